@@ -1,0 +1,181 @@
+"""Bearing-only EKF-SLAM: the state, a propagator, the updater and an initializer wired together.
+
+No I/O, no clocks: the filter is driven with samples in time order (see ``sequencer``). Every
+public entry validates its input fully before it changes anything.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..samples import BearingFrame, ImuSample, SampleError
+from . import bearing
+from .angles import wrap
+from .initializers.base import InitRecord, Initializer, Pending
+from .propagator import Propagator
+from .state import State
+from .updater import MeasurementStatus, Row, fuse
+from .vehicle import N_VEHICLE, POSE
+
+#: Frame time and filter time must agree to this (s): the sequencer predicts to the frame time.
+TIME_TOLERANCE = 1e-9
+
+
+class TimeError(ValueError):
+    """A sample is older than the filter's time or its interval is unusable."""
+
+
+@dataclass
+class FilterConfig:
+    imu_density: tuple[float, float, float] = (0.002, 0.01, 0.01)  # rad/s/sqrt(Hz), m/s^2/sqrt(Hz) x2
+    sigma_bearing: float = math.radians(1.0)  # rad, used when a frame has no sigma
+    gate: float = 6.63  # NIS gate per bearing: chi-square(1) at 99%
+    max_landmarks: int = 1000
+    max_clones: int = 96  # pose clones held by a delayed initializer at once
+    max_dt: float = 0.5  # s, the longest IMU interval the filter will integrate in one step
+    x0: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # [psi rad, vx m/s, vy m/s, x m, y m]
+    P0_sigma: tuple[float, ...] = (math.radians(0.1), 0.01, 0.01, 0.01, 0.01)  # same units
+
+    def validate(self) -> None:
+        def positive(name, seq):
+            a = np.asarray(seq, dtype=float)
+            if not (np.all(np.isfinite(a)) and np.all(a > 0)):
+                raise ValueError(f"{name}: must be finite and > 0, got {seq}")
+
+        positive("imu_density", self.imu_density)
+        positive("sigma_bearing", [self.sigma_bearing])
+        positive("gate", [self.gate])
+        positive("max_dt", [self.max_dt])
+        positive("P0_sigma", self.P0_sigma)
+        if len(self.imu_density) != 3 or len(self.x0) != 5 or len(self.P0_sigma) != 5:
+            raise ValueError("imu_density needs 3 values, x0 and P0_sigma 5")
+        if not np.all(np.isfinite(self.x0)):
+            raise ValueError("x0: must be finite")
+        if int(self.max_landmarks) < 1 or int(self.max_clones) < 0:
+            raise ValueError("max_landmarks must be >= 1 and max_clones >= 0")
+
+    @property
+    def max_dim(self) -> int:
+        # Landmarks (2 each; an inverse-depth feature takes 4 until converted) plus clones (3 each).
+        return N_VEHICLE + 4 * int(self.max_landmarks) + 3 * int(self.max_clones)
+
+
+@dataclass
+class FrameResult:
+    t: float
+    statuses: list[MeasurementStatus] = field(default_factory=list)
+
+
+class EkfSlam:
+    def __init__(self, config: FilterConfig, initializer: Initializer, t0: float | None = None):
+        config.validate()
+        self.config = config
+        self.state = State(config.max_dim, config.x0, np.diag(np.square(config.P0_sigma)))
+        self.propagator = Propagator(config.imu_density)
+        self.initializer = initializer
+        self.t = None if t0 is None else float(t0)
+        self.landmarks: dict[int, tuple] = {}  # source id -> state key
+        self.init_log: list[InitRecord] = []
+        self.counters: Counter[str] = Counter()
+
+    # --- prediction ----------------------------------------------------------------------------
+    def predict(self, imu: ImuSample, t_end: float | None = None) -> None:
+        """Predict from ``self.t`` to ``t_end`` (default ``imu.t``) with the sample's inputs.
+
+        The first sample only starts the clock when no ``t0`` was given.
+        """
+        if not isinstance(imu, ImuSample):
+            raise SampleError(f"expected an ImuSample, got {type(imu).__name__}")
+        t_end = imu.t if t_end is None else float(t_end)
+        if not math.isfinite(t_end) or t_end > imu.t + TIME_TOLERANCE:
+            raise TimeError(f"cannot predict past the sample's time {imu.t} (asked {t_end})")
+        if self.t is None:
+            self.t = t_end
+            return
+        dt = t_end - self.t
+        if dt < -TIME_TOLERANCE:
+            raise TimeError(f"time went backwards: sample at {t_end}, filter at {self.t}")
+        if dt <= TIME_TOLERANCE:
+            return
+        if dt > self.config.max_dt:
+            raise TimeError(f"IMU interval {dt:.3f} s exceeds max_dt {self.config.max_dt} s")
+        self.propagator.propagate(self.state, (imu.wz, imu.fx, imu.fy), dt)
+        self.t = t_end
+
+    # --- update --------------------------------------------------------------------------------
+    def update(self, frame: BearingFrame) -> FrameResult:
+        """Fuse one camera frame taken at the filter's current time."""
+        if not isinstance(frame, BearingFrame):
+            raise SampleError(f"expected a BearingFrame, got {type(frame).__name__}")
+        if self.t is None or abs(frame.t - self.t) > TIME_TOLERANCE:
+            raise TimeError(f"frame at {frame.t} but the filter is at {self.t}: predict to it first")
+        sigma = self.config.sigma_bearing if frame.sigma is None else frame.sigma
+        R = sigma * sigma
+        x = self.state.x
+        pose = x[list(POSE)]
+        rows: list[Row] = []
+        unmapped: list[tuple[int, float]] = []
+        for lid, z in frame.obs:
+            key = self.landmarks.get(lid)
+            if key is None:
+                unmapped.append((lid, z))
+                continue
+            blk = self.state.block(key)
+            rows.append(self.bearing_row(lid, "landmark", z, frame.pan, R, POSE, pose, blk.offset))
+        result = FrameResult(frame.t)
+        result.statuses += self.fuse(rows)
+        if unmapped:
+            result.statuses += self.initializer.process(self, frame.t, frame.pan, sigma, unmapped)
+        self.state.check_health()
+        self.counters["frames"] += 1
+        return result
+
+    def bearing_row(self, source_id, kind, z, pan, R, pose_idx, pose, lm_offset) -> Row:
+        """The linearized bearing of the landmark at ``lm_offset`` seen from the pose at ``pose_idx``."""
+        lm = self.state.x[lm_offset : lm_offset + 2]
+        z_hat, Z_pose, Z_l = bearing.predict(pose, lm, pan)
+        idx = np.array([*pose_idx, lm_offset, lm_offset + 1])
+        return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
+
+    def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
+        statuses = fuse(self.state, rows, self.config.gate, self.t)
+        for s in statuses:
+            self.counters["fused" if s.fused else f"rejected_{s.reason}"] += 1
+        return statuses
+
+    # --- map -----------------------------------------------------------------------------------
+    def insert_landmark(self, source_id: int, mean, cov) -> None:
+        """Put a known landmark (a prior map) into the state, uncorrelated with the rest."""
+        if source_id in self.landmarks or self.initializer.owns(source_id):
+            raise ValueError(f"landmark {source_id} is already in the state")
+        cov = np.asarray(cov, dtype=float)
+        if cov.shape != (2, 2) or not np.all(np.isfinite(cov)) or np.any(np.linalg.eigvalsh(cov) <= 0):
+            raise ValueError("landmark covariance must be a finite positive-definite 2x2 matrix")
+        key = ("lm", source_id)
+        self.state.augment(key, mean, [], np.zeros((2, 0)), cov)
+        self.landmarks[source_id] = key
+
+    def add_landmark(self, source_id: int, record: InitRecord, key) -> None:
+        self.landmarks[source_id] = key
+        self.init_log.append(record)
+
+    def landmark_estimates(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Mapped landmarks: id -> (mean (2,), covariance (2, 2)), copies."""
+        return {
+            lid: (self.state.mean(key).copy(), self.state.cov(key).copy())
+            for lid, key in self.landmarks.items()
+        }
+
+    def pending(self) -> list[Pending]:
+        return self.initializer.pending(self)
+
+    @property
+    def vehicle(self) -> np.ndarray:
+        return self.state.x[:N_VEHICLE].copy()
+
+    @property
+    def vehicle_cov(self) -> np.ndarray:
+        return self.state.P_vehicle.copy()

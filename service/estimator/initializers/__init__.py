@@ -1,0 +1,33 @@
+"""Landmark initializers behind one interface; ``make_initializer`` builds one by name."""
+from __future__ import annotations
+
+from .base import InitRecord, Initializer, Pending
+from .constrained import ConstrainedInitializer
+from .delayed import DelayedParams
+from .first_pair import FirstPairInitializer
+from .inverse_depth import InverseDepthInitializer, InverseDepthParams
+from .parallax import ParallaxThresholdInitializer
+
+_DELAYED = {
+    "constrained": ConstrainedInitializer,
+    "first-pair": FirstPairInitializer,
+    "parallax-threshold": ParallaxThresholdInitializer,
+}
+NAMES = (*_DELAYED, "inverse-depth")
+
+
+def make_initializer(name: str, **params) -> Initializer:
+    """An initializer by name, with parameter overrides (unknown names and keys raise)."""
+    if name in _DELAYED:
+        cls, params_cls = _DELAYED[name], DelayedParams
+    elif name == "inverse-depth":
+        cls, params_cls = InverseDepthInitializer, InverseDepthParams
+    else:
+        raise ValueError(f"unknown initializer {name!r}: choose one of {', '.join(NAMES)}")
+    try:
+        return cls(params_cls(**params))
+    except TypeError as e:
+        raise ValueError(f"initializer {name!r}: {e}") from None
+
+
+__all__ = ["InitRecord", "Initializer", "Pending", "make_initializer", "NAMES"]

@@ -1,0 +1,341 @@
+"""Delayed initialization from pairs of sightings, shared by three policies.
+
+Sightings of an unmapped id are kept as pose clones ``[psi, x, y]`` appended to the EKF state
+(stochastic cloning), so every later update keeps their cross-covariances exact. Candidate
+landmark positions come from pairs of sightings (the newest with each stored one), each with a
+first-order covariance from the joint covariance of the two poses and the two bearings. A
+policy decides which pair, if any, initializes the landmark; then the landmark is appended with
+the exact Jacobians, the other stored bearings are fused as ordinary updates, and the clones are
+removed. The policies differ only in ``admissible`` and ``choose``:
+
+- ``first-pair``: the first two sightings, whatever their parallax;
+- ``parallax-threshold``: the first pair that passes the parallax and range constraint;
+- ``constrained``: among the admissible pairs the one of least predicted uncertainty, once that
+  is good enough, or when the candidate must be decided.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from ..angles import wrap
+from ..triangulation import Intersection, intersect
+from ..updater import MeasurementStatus
+from ..vehicle import POSE
+from .base import InitRecord, Initializer, Pending
+
+NAN = float("nan")
+
+
+@dataclass(frozen=True)
+class DelayedParams:
+    """Thresholds of the pair constraint and of the sighting buffer.
+
+    Defaults suit bearings of about 1 deg at 5-20 Hz and ranges up to ~50 m.
+    """
+
+    #: rad. Minimum camera rotation angle (parallax) |alpha| of a pair, and pi - alpha_min the
+    #: maximum. 5 deg is about 3.5 bearing sigmas of the pair's difference at 1 deg per bearing.
+    alpha_min: float = math.radians(5.0)
+    #: The parallax must also exceed kappa times its own standard deviation (poses and bearings),
+    #: so that heading uncertainty cannot fake parallax.
+    kappa: float = 3.0
+    #: m. Both ranges along the rays must lie in [r_min, r_max]: in front of the camera and not
+    #: beyond where a bearing carries position information.
+    r_min: float = 0.5
+    r_max: float = 80.0
+    #: Constrained policy: initialize once sqrt(trace Sigma) of the best pair is below this
+    #: fraction of its range; 0.1 corresponds to a parallax of about 14 deg at 1 deg bearings.
+    rel_sigma_max: float = 0.1
+    #: Constrained policy, when a candidate must be decided (lost or too old): its best pair is
+    #: still used if within this looser bound, otherwise the candidate is dropped. A Gaussian
+    #: from a pair of small parallax is overconfident (heavy tails): better no landmark than that.
+    rel_sigma_max_forced: float = 0.15
+    #: rad. A sighting is stored (cloned) only when its ray turned this much from the last stored
+    #: one: a sighting not stored is a bearing lost, so this is small; it skips only sightings
+    #: that add almost nothing (a vehicle at rest, a landmark straight ahead).
+    min_store_parallax: float = math.radians(0.25)
+    #: Sightings stored per candidate, at most. A full buffer forces a decision (with the looser
+    #: bound of a forced one); if none passes, the least useful stored sighting is dropped.
+    max_sightings: int = 16
+    #: s. A candidate not seen for this long is decided now (initialized from its best
+    #: admissible stored pair, or dropped). Longer than a sweeping camera's absence (8 s period).
+    lost_timeout: float = 6.0
+    #: s. A candidate older than this is decided now.
+    max_wait: float = 30.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"initializer.{f.name}: must be finite and > 0, got {v!r}")
+        if self.alpha_min >= math.pi / 2:
+            raise ValueError("initializer.alpha_min: must be below pi/2")
+        if self.r_min >= self.r_max:
+            raise ValueError("initializer.r_min: must be below r_max")
+
+
+@dataclass(slots=True)
+class Sighting:
+    t: float
+    z: float
+    pan: float
+    sigma: float
+    clone: tuple | None  # state key of the pose clone; None = the vehicle's current pose
+
+
+@dataclass(slots=True)
+class Candidate:
+    source_id: int
+    first_t: float
+    last_t: float
+    stored: list[Sighting] = field(default_factory=list)
+    seen: int = 0
+
+
+@dataclass(slots=True)
+class PairEstimate:
+    a: Sighting
+    b: Sighting
+    ix: Intersection
+    idx: np.ndarray  # the six state indices [psi_a, x_a, y_a, psi_b, x_b, y_b]
+    G_x: np.ndarray  # (2, 6) dL/d(those states)
+    noise: np.ndarray  # (2, 2) bearing-noise part of the covariance
+    cov: np.ndarray  # (2, 2) predicted covariance of the point
+    cov_relative: np.ndarray  # (2, 2) the same, of the point relative to the newer camera
+    sigma_alpha: float  # standard deviation of the parallax
+
+    @property
+    def score(self) -> float:
+        """Predicted uncertainty of the pair's geometry: trace of the covariance of the point
+        relative to the camera (m^2). The vehicle's own position uncertainty is common to every
+        pair and carried exactly by the cross-covariances, so it must not veto an initialization
+        (after a long drift it would veto all of them)."""
+        return float(self.cov_relative[0, 0] + self.cov_relative[1, 1])
+
+    @property
+    def range(self) -> float:
+        return max(self.ix.r1, self.ix.r2)
+
+
+class DelayedInitializer(Initializer):
+    """The shared machinery; subclasses set ``name`` and override the policy hooks."""
+
+    stores_sightings = True
+    trigger = "threshold"  # what a choice made at a sighting is called in the init records
+
+    def __init__(self, params: DelayedParams | None = None, max_clones: int | None = None):
+        super().__init__()
+        self.params = params or DelayedParams()
+        self.max_clones = max_clones
+        self.candidates: dict[int, Candidate] = {}
+        self._clone_ids = itertools.count()
+        self._n_clones = 0
+
+    # --- policy hooks ------------------------------------------------------------------------
+    def admissible(self, pair: PairEstimate) -> bool:
+        """The constraint on a pair: parallax, its significance, and ranges."""
+        p = self.params
+        a = abs(pair.ix.parallax)
+        return (
+            p.alpha_min <= a <= math.pi - p.alpha_min
+            and a > p.kappa * pair.sigma_alpha
+            and p.r_min <= pair.ix.r1 <= p.r_max
+            and p.r_min <= pair.ix.r2 <= p.r_max
+        )
+
+    def choose(self, pairs: list[PairEstimate], forced: bool) -> PairEstimate | None:
+        raise NotImplementedError
+
+    # --- the frame ---------------------------------------------------------------------------
+    def owns(self, source_id: int) -> bool:
+        return source_id in self.candidates
+
+    def process(self, filt, t, pan, sigma, unmapped):
+        statuses: list[MeasurementStatus] = []
+        if self.max_clones is None:
+            self.max_clones = filt.config.max_clones
+        for lid, z in unmapped:
+            current = Sighting(t, z, pan, sigma, None)
+            cand = self.candidates.get(lid)
+            if cand is None:
+                statuses.append(self._start(filt, lid, current))
+                continue
+            cand.last_t = t
+            cand.seen += 1
+            pairs = [p for s in cand.stored if (p := self._pair(filt, s, current)) is not None]
+            admissible = [p for p in pairs if self.admissible(p)]
+            choice = self.choose(admissible, forced=False)
+            trigger = self.trigger
+            if choice is None and self._full(cand):
+                # The buffer is full: decide now, or make room by thinning it.
+                choice, trigger = self.choose(admissible, forced=True), "buffer_full"
+                if choice is None:
+                    self._thin(filt, cand)
+            if choice is not None:
+                statuses += self._initialize(filt, cand, choice, current, trigger)
+            else:
+                self._maybe_store(filt, cand, current)
+                statuses.append(_status(t, lid, "candidate"))
+        for cand in list(self.candidates.values()):
+            lost = t - cand.last_t > self.params.lost_timeout
+            old = t - cand.first_t > self.params.max_wait
+            if lost or old:
+                statuses += self._decide_now(filt, cand, "lost" if lost else "max_wait")
+        return statuses
+
+    def pending(self, filt) -> list[Pending]:
+        out = []
+        for cand in self.candidates.values():
+            best = None
+            if len(cand.stored) >= 2:
+                best = self.choose(self._admissible_stored_pairs(filt, cand), forced=True)
+            out.append(
+                Pending(
+                    cand.source_id,
+                    cand.seen,
+                    cand.first_t,
+                    None if best is None else best.ix.point.copy(),
+                    None if best is None else best.cov.copy(),
+                )
+            )
+        return out
+
+    # --- internals ---------------------------------------------------------------------------
+    def _start(self, filt, lid, current: Sighting) -> MeasurementStatus:
+        if self._n_clones >= self.max_clones:
+            self.counters["clone_budget_full"] += 1
+            return _status(current.t, lid, "clone_budget_full")
+        cand = Candidate(lid, current.t, current.t, seen=1)
+        self._store(filt, cand, current)
+        self.candidates[lid] = cand
+        self.counters["started"] += 1
+        return _status(current.t, lid, "candidate")
+
+    def _store(self, filt, cand: Candidate, s: Sighting) -> None:
+        key = ("clone", next(self._clone_ids))
+        filt.state.augment(key, filt.state.x[list(POSE)], list(POSE), np.eye(3))
+        self._n_clones += 1
+        s.clone = key
+        cand.stored.append(s)
+
+    def _full(self, cand: Candidate) -> bool:
+        return self.stores_sightings and len(cand.stored) >= self.params.max_sightings
+
+    def _thin(self, filt, cand: Candidate) -> None:
+        """Drop the stored sighting (never the first) whose ray is closest to its predecessor's:
+        it adds the least parallax. Its bearing is lost, which is what the buffer bound costs."""
+        x = filt.state.x
+        rays = [_ray(x, self._pose_idx(filt, s), s) for s in cand.stored]
+        gaps = [abs(wrap(rays[i] - rays[i - 1])) for i in range(1, len(rays))]
+        victim = cand.stored.pop(1 + int(np.argmin(gaps)))
+        filt.state.remove(victim.clone)
+        self._n_clones -= 1
+        self.counters["thinned"] += 1
+
+    def _maybe_store(self, filt, cand: Candidate, current: Sighting) -> None:
+        if not self.stores_sightings or self._full(cand):
+            return
+        if self._n_clones >= self.max_clones:
+            self.counters["clone_budget_full"] += 1
+            return
+        x = filt.state.x
+        last = cand.stored[-1]
+        turned = wrap(_ray(x, POSE, current) - _ray(x, filt.state.block(last.clone).indices, last))
+        if abs(turned) >= self.params.min_store_parallax:
+            self._store(filt, cand, current)
+
+    def _pose_idx(self, filt, s: Sighting):
+        return POSE if s.clone is None else tuple(filt.state.block(s.clone).indices)
+
+    def _pair(self, filt, a: Sighting, b: Sighting) -> PairEstimate | None:
+        x = filt.state.x
+        ia, ib = self._pose_idx(filt, a), self._pose_idx(filt, b)
+        ix = intersect(x[list(ia[1:])], _ray(x, ia, a), x[list(ib[1:])], _ray(x, ib, b))
+        if ix is None:
+            return None
+        idx = np.array(ia + ib)
+        P6 = filt.state.P[np.ix_(idx, idx)]
+        G_x = np.column_stack([ix.L_th1, ix.L_p1, ix.L_th2, ix.L_p2])
+        noise = a.sigma**2 * np.outer(ix.L_th1, ix.L_th1) + b.sigma**2 * np.outer(ix.L_th2, ix.L_th2)
+        cov = G_x @ P6 @ G_x.T + noise
+        G_rel = G_x.copy()
+        G_rel[:, 4:6] -= np.eye(2)  # d(L - p_b)
+        cov_relative = G_rel @ P6 @ G_rel.T + noise
+        var_alpha = P6[0, 0] + P6[3, 3] - 2.0 * P6[0, 3] + a.sigma**2 + b.sigma**2
+        return PairEstimate(
+            a, b, ix, idx, G_x, noise, cov, cov_relative, math.sqrt(max(var_alpha, 0.0))
+        )
+
+    def _admissible_stored_pairs(self, filt, cand: Candidate) -> list[PairEstimate]:
+        pairs = (self._pair(filt, a, b) for a, b in itertools.combinations(cand.stored, 2))
+        return [p for p in pairs if p is not None and self.admissible(p)]
+
+    def _decide_now(self, filt, cand: Candidate, why: str) -> list[MeasurementStatus]:
+        choice = self.choose(self._admissible_stored_pairs(filt, cand), forced=True)
+        if choice is not None:
+            self.counters[f"initialized_on_{why}"] += 1
+            return self._initialize(filt, cand, choice, None, why)
+        self.counters[f"dropped_{why}"] += 1
+        self._discard(filt, cand)
+        return []
+
+    def _discard(self, filt, cand: Candidate) -> None:
+        for s in cand.stored:
+            filt.state.remove(s.clone)
+            self._n_clones -= 1
+        del self.candidates[cand.source_id]
+
+    def _initialize(self, filt, cand, pair: PairEstimate, current: Sighting | None, trigger: str):
+        lid = cand.source_id
+        if len(filt.landmarks) >= filt.config.max_landmarks:
+            self.counters["map_full"] += 1
+            self._discard(filt, cand)
+            return [_status(filt.t, lid, "map_full")]
+        key = ("lm", lid)
+        blk = filt.state.augment(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
+        point_from_pair = pair.ix.point.copy()
+        # The bearings not used by the pair carry information too: fuse them against their clones.
+        x = filt.state.x
+        rows = []
+        for s in cand.stored:
+            if s is pair.a or s is pair.b:
+                continue
+            idx = self._pose_idx(filt, s)
+            rows.append(
+                filt.bearing_row(lid, "stored", s.z, s.pan, s.sigma**2, idx, x[list(idx)], blk.offset)
+            )
+        statuses = filt.fuse(rows)
+        self._discard(filt, cand)
+        blk = filt.state.block(key)
+        filt.add_landmark(
+            lid,
+            InitRecord(
+                source_id=lid,
+                t=filt.t,
+                first_t=cand.first_t,
+                sightings=cand.seen,
+                parallax=pair.ix.parallax,
+                point_from_pair=point_from_pair,
+                point=filt.state.mean(key).copy(),
+                cov=filt.state.cov(key).copy(),
+                method=self.name,
+                trigger=trigger,
+            ),
+            key,
+        )
+        self.counters["initialized"] += 1
+        if current is not None:
+            statuses.append(_status(filt.t, lid, "initialized"))
+        return statuses
+
+
+def _ray(x, pose_idx, s: Sighting) -> float:
+    return x[pose_idx[0]] + s.pan + s.z
+
+
+def _status(t, lid, reason) -> MeasurementStatus:
+    return MeasurementStatus(t, lid, "initializer", NAN, NAN, NAN, NAN, False, reason)

@@ -1,0 +1,172 @@
+"""The EKF state: preallocated mean and covariance with named blocks.
+
+Layout: the vehicle ``[psi, vx, vy, x, y]`` at indices 0-4, then blocks appended in order:
+Cartesian landmarks (2), pose clones ``[psi, x, y]`` (3), inverse-depth features (4). Storage is
+allocated once for ``max_dim`` states; the live part is the leading ``n x n`` view.
+
+Prediction changes only the vehicle block and the vehicle-to-map cross block. The cross block
+is not touched per IMU sample: the product ``Phi`` of the vehicle transition matrices is
+accumulated and applied once, when anything next reads the covariance (exact, because the map
+is static and process noise enters only the vehicle block).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Hashable
+
+import numpy as np
+
+from .vehicle import N_VEHICLE
+
+
+class StateError(RuntimeError):
+    """A request the state cannot honour (full, unknown block, unhealthy covariance)."""
+
+
+@dataclass(slots=True)
+class Block:
+    offset: int
+    size: int
+
+    @property
+    def indices(self) -> np.ndarray:
+        return np.arange(self.offset, self.offset + self.size)
+
+
+class State:
+    def __init__(self, max_dim: int, x0, P0):
+        x0 = np.asarray(x0, dtype=float)
+        P0 = np.asarray(P0, dtype=float)
+        if x0.shape != (N_VEHICLE,) or P0.shape != (N_VEHICLE, N_VEHICLE):
+            raise ValueError(f"initial state must be ({N_VEHICLE},) and ({N_VEHICLE},{N_VEHICLE})")
+        if max_dim < N_VEHICLE:
+            raise ValueError(f"max_dim must be at least {N_VEHICLE}")
+        self.max_dim = int(max_dim)
+        self._x = np.zeros(self.max_dim)
+        self._P = np.zeros((self.max_dim, self.max_dim))
+        self._x[:N_VEHICLE] = x0
+        self._P[:N_VEHICLE, :N_VEHICLE] = P0
+        self.n = N_VEHICLE
+        self._blocks: dict[Hashable, Block] = {}
+        self._phi: np.ndarray | None = None
+
+    # --- views -------------------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        return self._x[: self.n]
+
+    @property
+    def P(self) -> np.ndarray:
+        """The live covariance (a view); pending prediction is applied first."""
+        self.flush()
+        return self._P[: self.n, : self.n]
+
+    @property
+    def P_vehicle(self) -> np.ndarray:
+        """The vehicle block alone: always current, no flush needed."""
+        return self._P[:N_VEHICLE, :N_VEHICLE]
+
+    def block(self, key: Hashable) -> Block:
+        try:
+            return self._blocks[key]
+        except KeyError:
+            raise StateError(f"no block {key!r} in the state") from None
+
+    def has(self, key: Hashable) -> bool:
+        return key in self._blocks
+
+    def keys(self):
+        return self._blocks.keys()
+
+    def mean(self, key: Hashable) -> np.ndarray:
+        b = self.block(key)
+        return self._x[b.offset : b.offset + b.size]
+
+    def cov(self, key: Hashable) -> np.ndarray:
+        b = self.block(key)
+        self.flush()
+        return self._P[b.offset : b.offset + b.size, b.offset : b.offset + b.size]
+
+    # --- prediction --------------------------------------------------------------------------
+    def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:
+        """``P_vv <- F P_vv F^T + Q``; the cross block waits in ``Phi``."""
+        Pvv = self._P[:N_VEHICLE, :N_VEHICLE]
+        Pvv[...] = F_x @ Pvv @ F_x.T + Q
+        self._x[:N_VEHICLE] = xv_next
+        if self.n > N_VEHICLE:
+            self._phi = F_x if self._phi is None else F_x @ self._phi
+
+    def flush(self) -> None:
+        if self._phi is None:
+            return
+        n = self.n
+        cross = self._P[:N_VEHICLE, N_VEHICLE:n]
+        cross[...] = self._phi @ cross
+        self._P[N_VEHICLE:n, :N_VEHICLE] = cross.T
+        self._phi = None
+
+    # --- structure ---------------------------------------------------------------------------
+    def augment(self, key: Hashable, mean, idx, G_x, noise_cov=None) -> Block:
+        """Append a block ``g(x[idx], w)`` linearized as ``G_x`` (size x len(idx)) plus noise.
+
+        Cross-covariances with every existing state follow exactly: ``P_new,all = G_x P[idx, :]``.
+        """
+        if key in self._blocks:
+            raise StateError(f"block {key!r} already exists")
+        mean = np.asarray(mean, dtype=float).reshape(-1)
+        size = mean.size
+        G_x = np.asarray(G_x, dtype=float).reshape(size, len(idx))
+        if self.n + size > self.max_dim:
+            raise StateError(f"state full: {self.n} + {size} > max_dim {self.max_dim}")
+        if not np.all(np.isfinite(mean)) or not np.all(np.isfinite(G_x)):
+            raise StateError(f"block {key!r}: non-finite mean or Jacobian")
+        P = self.P
+        n = self.n
+        idx = np.asarray(idx, dtype=np.intp)
+        cross = G_x @ P[idx, :]  # (size, n)
+        new = cross[:, idx] @ G_x.T
+        if noise_cov is not None:
+            new = new + noise_cov
+        o = n
+        self._P[o : o + size, :n] = cross
+        self._P[:n, o : o + size] = cross.T
+        self._P[o : o + size, o : o + size] = 0.5 * (new + new.T)
+        self._x[o : o + size] = mean
+        self.n = n + size
+        blk = Block(o, size)
+        self._blocks[key] = blk
+        return blk
+
+    def remove(self, key: Hashable) -> None:
+        """Drop a block (marginalize it out) and close the gap."""
+        b = self.block(key)
+        self.flush()
+        n, o, s = self.n, b.offset, b.size
+        tail = slice(o + s, n)
+        if o + s < n:
+            # numpy copes with the overlapping source and destination.
+            self._x[o : n - s] = self._x[tail]
+            self._P[o : n - s, :n] = self._P[tail, :n]
+            self._P[:n, o : n - s] = self._P[:n, tail]
+        self.n = n - s
+        del self._blocks[key]
+        for other in self._blocks.values():
+            if other.offset > o:
+                other.offset -= s
+
+    def apply_correction(self, dx: np.ndarray, K: np.ndarray, PHt: np.ndarray) -> None:
+        """``x += dx``; ``P -= K PHt^T`` (the rank-m EKF covariance change), kept symmetric."""
+        n = self.n
+        self._x[:n] += dx
+        P = self._P[:n, :n]
+        P -= K @ PHt.T
+        P += P.T
+        P *= 0.5
+
+    def check_health(self) -> None:
+        P = self.P
+        d = np.diag(P)
+        if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(d))):
+            raise StateError("non-finite state or covariance")
+        if np.any(d <= 0.0):
+            raise StateError(f"non-positive variance at index {int(np.argmin(d))}")

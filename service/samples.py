@@ -1,0 +1,92 @@
+"""The one typed, timestamped sample stream that every driver yields and the estimator consumes.
+
+Pure data and validation: no I/O. Every field is checked on construction, so a sample that
+exists is a sample the filter can use.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+#: A camera frame with more bearings than this is treated as malformed (absurd size).
+MAX_BEARINGS_PER_FRAME = 1024
+
+
+class SampleError(ValueError):
+    """A sample failed validation; the message names the field and the reason."""
+
+
+def _finite(name: str, value: float) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise SampleError(f"{name}: expected a number, got {type(value).__name__}") from None
+    if not math.isfinite(v):
+        raise SampleError(f"{name}: must be finite, got {v}")
+    return v
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """One IMU sample in the paper's body frame (x forward, y left, z up).
+
+    The values hold over the interval that ends at ``t`` (since the previous sample).
+    """
+
+    t: float  # s, estimator clock
+    wz: float  # rad/s, yaw rate, counter-clockwise positive
+    fx: float  # m/s^2, specific force along body x
+    fy: float  # m/s^2, specific force along body y
+
+    def __post_init__(self) -> None:
+        for name in ("t", "wz", "fx", "fy"):
+            object.__setattr__(self, name, _finite(name, getattr(self, name)))
+
+
+@dataclass(frozen=True, slots=True)
+class BearingFrame:
+    """One pan-tilt camera frame: bearings to tracked landmarks, all taken at ``t``.
+
+    ``pan`` is the camera azimuth from body x, counter-clockwise; each bearing is measured in the
+    camera frame, counter-clockwise from the optical axis. ``sigma`` (rad) overrides the
+    configured bearing noise for this frame when given.
+    """
+
+    t: float
+    pan: float
+    obs: tuple[tuple[int, float], ...]
+    sigma: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "t", _finite("t", self.t))
+        object.__setattr__(self, "pan", _finite("pan", self.pan))
+        if self.sigma is not None:
+            s = _finite("sigma", self.sigma)
+            if not s > 0.0:
+                raise SampleError(f"sigma: must be > 0, got {s}")
+            object.__setattr__(self, "sigma", s)
+        try:
+            raw = list(self.obs)
+        except TypeError:
+            raise SampleError("obs: expected a list of [id, bearing] pairs") from None
+        if len(raw) > MAX_BEARINGS_PER_FRAME:
+            raise SampleError(f"obs: {len(raw)} bearings exceed the limit {MAX_BEARINGS_PER_FRAME}")
+        seen: set[int] = set()
+        obs = []
+        for i, pair in enumerate(raw):
+            try:
+                lid, z = pair
+            except (TypeError, ValueError):
+                raise SampleError(f"obs[{i}]: expected [id, bearing]") from None
+            if isinstance(lid, bool) or not isinstance(lid, int):
+                raise SampleError(f"obs[{i}]: id must be an integer, got {type(lid).__name__}")
+            if lid < 0 or lid >= 2**63:
+                raise SampleError(f"obs[{i}]: id {lid} out of range")
+            if lid in seen:
+                raise SampleError(f"obs[{i}]: id {lid} appears twice in one frame")
+            seen.add(lid)
+            zf = _finite(f"obs[{i}].bearing", z)
+            if abs(zf) > math.pi + 1e-9:
+                raise SampleError(f"obs[{i}].bearing: {zf} rad is outside [-pi, pi]")
+            obs.append((int(lid), zf))
+        object.__setattr__(self, "obs", tuple(obs))
