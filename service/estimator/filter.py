@@ -38,6 +38,10 @@ class FilterConfig:
     max_dt: float = 0.5  # s, the longest IMU interval the filter will integrate in one step
     x0: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # [psi rad, vx m/s, vy m/s, x m, y m]
     P0_sigma: tuple[float, ...] = (math.radians(0.1), 0.01, 0.01, 0.01, 0.01)  # same units
+    #: "fej": first-estimates Jacobians (landmarks and clones at their first estimate, the
+    #: vehicle at its prior), which keep the unobservable global heading unobservable;
+    #: "standard": every Jacobian at the latest estimate, the textbook EKF.
+    jacobians: str = "fej"
 
     def validate(self) -> None:
         def positive(name, seq):
@@ -54,6 +58,8 @@ class FilterConfig:
             raise ValueError("imu_density needs 3 values, x0 and P0_sigma 5")
         if not np.all(np.isfinite(self.x0)):
             raise ValueError("x0: must be finite")
+        if self.jacobians not in ("fej", "standard"):
+            raise ValueError(f"jacobians: must be 'fej' or 'standard', got {self.jacobians!r}")
         if int(self.max_landmarks) < 1 or int(self.max_clones) < 0:
             raise ValueError("max_landmarks must be >= 1 and max_clones >= 0")
 
@@ -80,6 +86,8 @@ class EkfSlam:
         self.landmarks: dict[int, tuple] = {}  # source id -> state key
         self.init_log: list[InitRecord] = []
         self.counters: Counter[str] = Counter()
+        self.fej = config.jacobians == "fej"
+        self._prior_xv: np.ndarray | None = None  # vehicle before the last update (FEJ)
 
     # --- prediction ----------------------------------------------------------------------------
     def predict(self, imu: ImuSample, t_end: float | None = None) -> None:
@@ -102,7 +110,8 @@ class EkfSlam:
             return
         if dt > self.config.max_dt:
             raise TimeError(f"IMU interval {dt:.3f} s exceeds max_dt {self.config.max_dt} s")
-        self.propagator.propagate(self.state, (imu.wz, imu.fx, imu.fy), dt)
+        self.propagator.propagate(self.state, (imu.wz, imu.fx, imu.fy), dt, self._prior_xv)
+        self._prior_xv = None
         self.t = t_end
 
     # --- update --------------------------------------------------------------------------------
@@ -114,8 +123,8 @@ class EkfSlam:
             raise TimeError(f"frame at {frame.t} but the filter is at {self.t}: predict to it first")
         sigma = self.config.sigma_bearing if frame.sigma is None else frame.sigma
         R = sigma * sigma
-        x = self.state.x
-        pose = x[list(POSE)]
+        if self.fej and self._prior_xv is None:
+            self._prior_xv = self.state.x[:N_VEHICLE].copy()
         rows: list[Row] = []
         unmapped: list[tuple[int, float]] = []
         for lid, z in frame.obs:
@@ -123,8 +132,7 @@ class EkfSlam:
             if key is None:
                 unmapped.append((lid, z))
                 continue
-            blk = self.state.block(key)
-            rows.append(self.bearing_row(lid, "landmark", z, frame.pan, R, POSE, pose, blk.offset))
+            rows.append(self.bearing_row(lid, "landmark", z, frame.pan, R, None, key))
         result = FrameResult(frame.t)
         result.statuses += self.fuse(rows)
         if unmapped:
@@ -133,12 +141,32 @@ class EkfSlam:
         self.counters["frames"] += 1
         return result
 
-    def bearing_row(self, source_id, kind, z, pan, R, pose_idx, pose, lm_offset) -> Row:
-        """The linearized bearing of the landmark at ``lm_offset`` seen from the pose at ``pose_idx``."""
-        lm = self.state.x[lm_offset : lm_offset + 2]
-        z_hat, Z_pose, Z_l = bearing.predict(pose, lm, pan)
-        idx = np.array([*pose_idx, lm_offset, lm_offset + 1])
+    def bearing_row(self, source_id, kind, z, pan, R, clone_key, lm_key) -> Row:
+        """The linearized bearing of landmark ``lm_key`` seen from the vehicle (``clone_key``
+        None) or from a pose clone. The innovation is at the latest estimate; with FEJ the
+        Jacobian is at the first estimates (the prior for the vehicle)."""
+        st = self.state
+        if clone_key is None:
+            pose_idx = POSE
+            pose = st.x[list(POSE)]
+            pose_lin = self._prior_xv[list(POSE)] if self.fej and self._prior_xv is not None else pose
+        else:
+            blk = st.block(clone_key)
+            pose_idx = tuple(blk.indices)
+            pose = st.mean(clone_key)
+            pose_lin = st.first_estimate(clone_key) if self.fej else pose
+        lm_off = st.block(lm_key).offset
+        lm = st.mean(lm_key)
+        z_hat = bearing.predict(pose, lm, pan, jacobians=False)
+        lm_lin = st.first_estimate(lm_key) if self.fej else lm
+        _, Z_pose, Z_l = bearing.predict(pose_lin, lm_lin, pan)
+        idx = np.array([*pose_idx, lm_off, lm_off + 1])
         return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
+
+    def pose_first_estimate(self) -> np.ndarray:
+        """The vehicle pose a new clone should keep as its first estimate."""
+        src = self._prior_xv if self.fej and self._prior_xv is not None else self.state.x
+        return src[list(POSE)].copy()
 
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
         statuses = fuse(self.state, rows, self.config.gate, self.t)

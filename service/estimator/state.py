@@ -48,6 +48,7 @@ class State:
         self._P[:N_VEHICLE, :N_VEHICLE] = P0
         self.n = N_VEHICLE
         self._blocks: dict[Hashable, Block] = {}
+        self._first: dict[Hashable, np.ndarray] = {}
         self._phi: np.ndarray | None = None
 
     # --- views -------------------------------------------------------------------------------
@@ -82,6 +83,11 @@ class State:
         b = self.block(key)
         return self._x[b.offset : b.offset + b.size]
 
+    def first_estimate(self, key: Hashable) -> np.ndarray:
+        """The block's estimate when it was appended (for first-estimates Jacobians)."""
+        self.block(key)
+        return self._first[key]
+
     def cov(self, key: Hashable) -> np.ndarray:
         b = self.block(key)
         self.flush()
@@ -106,10 +112,11 @@ class State:
         self._phi = None
 
     # --- structure ---------------------------------------------------------------------------
-    def augment(self, key: Hashable, mean, idx, G_x, noise_cov=None) -> Block:
+    def augment(self, key: Hashable, mean, idx, G_x, noise_cov=None, first=None) -> Block:
         """Append a block ``g(x[idx], w)`` linearized as ``G_x`` (size x len(idx)) plus noise.
 
         Cross-covariances with every existing state follow exactly: ``P_new,all = G_x P[idx, :]``.
+        ``first`` is the block's first estimate if not its mean.
         """
         if key in self._blocks:
             raise StateError(f"block {key!r} already exists")
@@ -135,6 +142,7 @@ class State:
         self.n = n + size
         blk = Block(o, size)
         self._blocks[key] = blk
+        self._first[key] = mean.copy() if first is None else np.array(first, dtype=float)
         return blk
 
     def remove(self, key: Hashable) -> None:
@@ -150,6 +158,7 @@ class State:
             self._P[:n, o : n - s] = self._P[:n, tail]
         self.n = n - s
         del self._blocks[key]
+        del self._first[key]
         for other in self._blocks.values():
             if other.offset > o:
                 other.offset -= s

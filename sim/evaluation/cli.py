@@ -23,6 +23,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed0", type=int, default=0, help="first seed; runs use seed0..seed0+runs-1")
     p.add_argument("--scenarios", default="webmap,densemap", help="comma-separated scenario names")
     p.add_argument("--initializers", default=",".join(default_initializers()))
+    p.add_argument(
+        "--jacobians",
+        default="fej,standard",
+        help="filter variants: fej (first-estimates Jacobians), standard (textbook EKF), or both",
+    )
     p.add_argument("--no-batch", action="store_true", help="skip the batch optimum")
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
     p.add_argument("--out", default="docs", help="folder for results.md, results.json, figures/")
@@ -41,11 +46,16 @@ def main(args: argparse.Namespace, command: str) -> int:
     for name in inits:
         if name not in NAMES:
             raise SystemExit(f"unknown initializer {name!r}: choose from {', '.join(NAMES)}")
+    modes = [m for m in args.jacobians.split(",") if m]
+    for m in modes:
+        if m not in ("fej", "standard"):
+            raise SystemExit(f"unknown --jacobians {m!r}: choose fej, standard")
+    variants = tuple(n if m == "fej" else f"{n}@{m}" for m in modes for n in inits)
     scenarios = [s for s in args.scenarios.split(",") if s]
     for s in scenarios:
         load_scenario(s)  # fail now, with the scenario's own message
     jobs = [
-        Job(s, seed, inits, not args.no_batch)
+        Job(s, seed, variants, not args.no_batch)
         for s in scenarios
         for seed in range(args.seed0, args.seed0 + args.runs)
     ]
@@ -60,7 +70,7 @@ def main(args: argparse.Namespace, command: str) -> int:
         "command": command,
         "runs": args.runs,
         "seed0": args.seed0,
-        "initializers": inits,
+        "variants": variants,
         "elapsed_s": round(elapsed, 1),
         "python": platform.python_version(),
     }
@@ -79,7 +89,10 @@ def main(args: argparse.Namespace, command: str) -> int:
 
         fig_dir.mkdir(parents=True, exist_ok=True)
     for s in scenarios:
-        parts.append(markdown_table(s, report[s]))
+        for m in modes:
+            names = [v for v in variants if (("@" in v) == (m != "fej"))]
+            label = "first-estimates Jacobians" if m == "fej" else "standard EKF Jacobians"
+            parts.append(markdown_table(s, report[s], names, label))
         if not args.no_plots:
             files = plot_scenario(s, report[s], simulate(s, report[s]["seeds"][0]), fig_dir)
             parts.append("\n".join(f"![{f.stem}](figures/{f.name})" for f in files) + "\n")

@@ -48,10 +48,9 @@ def _fmt(v, fmt) -> str:
     return fmt.format(v)
 
 
-def markdown_table(scenario: str, data: dict) -> str:
-    names = list(data["filters"])
-    lines = [f"### {scenario} ({len(data['seeds'])} runs)", ""]
-    lines.append("| metric | " + " | ".join(names) + " |")
+def markdown_table(scenario: str, data: dict, names: list[str], label: str) -> str:
+    lines = [f"### {scenario}, {label} ({len(data['seeds'])} runs)", ""]
+    lines.append("| metric | " + " | ".join(n.split("@")[0] for n in names) + " |")
     lines.append("|---|" + "---|" * len(names))
     for key, label, fmt in ROWS:
         vals = [_get(data["filters"][n], key) for n in names]
@@ -109,7 +108,8 @@ def _ellipse(ax, mean, cov, k=3.0, **kw):
 def plot_scenario(scenario: str, data: dict, run_truth, out_dir: Path) -> list[Path]:
     """Trajectory and map, errors with 3-sigma bounds (first seed), ANEES, error vs parallax."""
     plt = _plt()
-    names = list(data["filters"])
+    variants = list(data["filters"])
+    names = [n for n in variants if "@" not in n] or variants  # the maps and errors of the FEJ filters
     runs = data["runs"]
     files = []
 
@@ -127,6 +127,11 @@ def plot_scenario(scenario: str, data: dict, run_truth, out_dir: Path) -> list[P
             _ellipse(ax, np.array(mean), np.array(cov), color="r", lw=0.5)
         ax.set_title(f"{name} (seed {data['seeds'][0]})")
         ax.set_aspect("equal")
+        # Diverged landmarks far away would shrink the map to a dot: frame the truth.
+        xy = np.vstack([run_truth.frame_truth[:, 3:5], lm])
+        lo, hi = xy.min(axis=0) - 20, xy.max(axis=0) + 20
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
         ax.set_xlabel("x (m)")
     axes[0][0].set_ylabel("y (m)")
     axes[0][0].legend(fontsize=7, loc="best")
@@ -154,10 +159,12 @@ def plot_scenario(scenario: str, data: dict, run_truth, out_dir: Path) -> list[P
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(8, 4))
-    for name in names:
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name in variants:
         c = data["filters"][name]["anees_pose"]
-        ax.semilogy(c["t"], c["series"], lw=0.9, label=name)
+        base = name.split("@")[0]
+        color = f"C{names.index(base)}" if base in names else None
+        ax.semilogy(c["t"], c["series"], "--" if "@" in name else "-", color=color, lw=0.9, label=name)
     lo, hi = data["filters"][names[0]]["anees_pose"]["band"]
     ax.axhspan(lo, hi, color="g", alpha=0.2, label="95% band")
     ax.axhline(3.0, color="g", lw=0.6)

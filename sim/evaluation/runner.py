@@ -215,16 +215,28 @@ def run_batch(run: SimRun, initial: FilterTrace) -> BatchMetrics:
     )
 
 
+def split_variant(variant: str) -> tuple[str, str]:
+    """``"constrained"`` -> (constrained, fej); ``"constrained@standard"`` -> (.., standard)."""
+    name, _, mode = variant.partition("@")
+    return name, mode or "fej"
+
+
 def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_series: bool = True):
-    """All filters (and the batch optimum) on one simulated run: ``(metrics by name, batch)``."""
+    """All filters (and the batch optimum) on one simulated run: ``(metrics by variant, batch)``.
+
+    A variant is an initializer name, with ``@standard`` for textbook Jacobians (FEJ otherwise).
+    """
     from ..simulate import simulate
 
     run = simulate(scenario, seed)
-    traces = {name: run_filter(run, name) for name in initializers}
+    traces = {}
+    for variant in initializers:
+        name, mode = split_variant(variant)
+        traces[variant] = run_filter(run, name, jacobians=mode)
     out = {name: metrics(run, tr) for name, tr in traces.items()}
     batch_metrics = None
     if batch:
-        start_from = traces.get("constrained") or next(iter(traces.values()))
+        start_from = traces.get("constrained") or next(iter(traces.values()))  # a good start
         batch_metrics = run_batch(run, start_from)
     if not keep_series:
         for m in out.values():

@@ -13,7 +13,10 @@ from service.estimator.sequencer import Sequencer
 from service.samples import BearingFrame, ImuSample, SampleError
 
 LANDMARKS = {3: np.array([12.0, 8.0]), 7: np.array([-5.0, 14.0]), 9: np.array([20.0, -6.0])}
-CONFIG = FilterConfig(x0=(0.1, 2.0, 0.5, 0.0, 0.0), P0_sigma=(0.02, 0.1, 0.1, 0.3, 0.3), gate=1e9)
+# The textbook EKF has every Jacobian at the latest estimate: compare like with like.
+CONFIG = FilterConfig(
+    x0=(0.1, 2.0, 0.5, 0.0, 0.0), P0_sigma=(0.02, 0.1, 0.1, 0.3, 0.3), gate=1e9, jacobians="standard"
+)
 
 
 def drive(seconds=4.0, imu_rate=100.0, frame_rate=5.0, frame_offset=0.0037, seed=0):
@@ -202,3 +205,50 @@ def test_outlier_bearing_is_gated_counted_and_not_fused():
     assert by_id[3].fused and by_id[3].reason == "fused"
     assert not by_id[7].fused and by_id[7].reason == "gate" and by_id[7].test_ratio > 1
     assert filt.counters["rejected_gate"] == 1 and filt.counters["fused"] == 1
+
+
+def rotation_nullspace(xv, landmarks):
+    """The change of the state under a small rotation of the whole world about the origin."""
+    J = np.array([[0.0, -1.0], [1.0, 0.0]])
+    n = [1.0, *(J @ xv[1:3]), *(J @ xv[3:5])]
+    for lm in landmarks:
+        n += list(J @ lm)
+    return np.array(n)
+
+
+def test_fej_transition_maps_the_rotation_nullspace_onto_itself():
+    from service.estimator.propagator import Propagator
+    from service.estimator.state import State
+
+    rng = np.random.default_rng(5)
+    prior = rng.normal(size=5) * [1, 2, 2, 10, 10]
+    posterior = prior + rng.normal(size=5) * 0.3  # an update moved the estimate
+    state = State(5, posterior, np.eye(5))
+    captured = {}
+    state.propagate_vehicle = lambda x_next, F_x, Q: captured.update(x=x_next, F=F_x)
+    Propagator((0.01, 0.1, 0.1)).propagate(state, (0.3, 0.5, -0.2), 0.01, prior_xv=prior)
+    np.testing.assert_allclose(
+        captured["F"] @ rotation_nullspace(prior, []), rotation_nullspace(captured["x"], []), atol=1e-12
+    )
+
+
+def test_fej_bearing_row_is_blind_to_a_rotation_of_the_world():
+    cfg = dataclasses.replace(CONFIG, jacobians="fej")
+    filt = EkfSlam(cfg, make_initializer("constrained"), t0=0.0)
+    filt.insert_landmark(3, LANDMARKS[3], np.eye(2))
+    first = filt.state.first_estimate(("lm", 3)).copy()
+    filt.predict(ImuSample(0.01, 0.1, 0.2, 0.3))
+    prior = filt.state.x[:5].copy()
+    filt._prior_xv = prior  # as update() records it before correcting
+    filt.state.x[5:7] += [0.7, -0.4]  # the landmark estimate moved since it was first seen
+    row = filt.bearing_row(3, "landmark", 0.0, 0.0, 1e-4, None, ("lm", 3))
+    N = rotation_nullspace(prior, [first])
+    H = np.zeros(7)
+    H[row.idx] = row.H
+    assert abs(H @ N) < 1e-12
+    # The standard Jacobian at the moved estimate is not: that is the spurious information.
+    filt.fej = False
+    row = filt.bearing_row(3, "landmark", 0.0, 0.0, 1e-4, None, ("lm", 3))
+    H[:] = 0
+    H[row.idx] = row.H
+    assert abs(H @ N) > 1e-3

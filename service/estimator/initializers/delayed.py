@@ -217,7 +217,9 @@ class DelayedInitializer(Initializer):
 
     def _store(self, filt, cand: Candidate, s: Sighting) -> None:
         key = ("clone", next(self._clone_ids))
-        filt.state.augment(key, filt.state.x[list(POSE)], list(POSE), np.eye(3))
+        filt.state.augment(
+            key, filt.state.x[list(POSE)], list(POSE), np.eye(3), first=filt.pose_first_estimate()
+        )
         self._n_clones += 1
         s.clone = key
         cand.stored.append(s)
@@ -299,15 +301,11 @@ class DelayedInitializer(Initializer):
         blk = filt.state.augment(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
         point_from_pair = pair.ix.point.copy()
         # The bearings not used by the pair carry information too: fuse them against their clones.
-        x = filt.state.x
-        rows = []
-        for s in cand.stored:
-            if s is pair.a or s is pair.b:
-                continue
-            idx = self._pose_idx(filt, s)
-            rows.append(
-                filt.bearing_row(lid, "stored", s.z, s.pan, s.sigma**2, idx, x[list(idx)], blk.offset)
-            )
+        rows = [
+            filt.bearing_row(lid, "stored", s.z, s.pan, s.sigma**2, s.clone, key)
+            for s in cand.stored
+            if s is not pair.a and s is not pair.b
+        ]
         statuses = filt.fuse(rows)
         self._discard(filt, cand)
         blk = filt.state.block(key)
