@@ -149,6 +149,7 @@ def aggregate(results) -> dict:
                 "pos_rmse": _mean(b.pos_rmse for b in batches),
                 "heading_rmse_deg": math.degrees(_mean(b.heading_rmse for b in batches)),
                 "landmark_rmse": _mean(b.landmark_rmse for b in batches),
+                "landmark_median": _mean(b.landmark_median for b in batches),
                 "converged": sum(b.converged for b in batches),
                 "runtime_s": _mean(b.runtime_s for b in batches),
             },

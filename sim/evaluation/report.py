@@ -64,7 +64,9 @@ def markdown_table(scenario: str, data: dict, names: list[str], label: str) -> s
     if b:
         lines.append(
             f"Batch optimum on the same runs: position RMSE {b['pos_rmse']:.2f} m, heading RMSE "
-            f"{b['heading_rmse_deg']:.2f} deg, landmark RMSE {b['landmark_rmse']:.2f} m "
+            f"{b['heading_rmse_deg']:.2f} deg, landmark error median {b['landmark_median']:.2f} m, RMSE "
+            f"{b['landmark_rmse']:.2f} m over every landmark it could place (a few seen at tiny "
+            f"parallax are poor; the ratios above use the landmarks both estimated) "
             f"({b['converged']}/{len(data['seeds'])} converged, {b['runtime_s']:.1f} s per run)."
         )
     return "\n".join(lines) + "\n"

@@ -176,6 +176,7 @@ class BatchMetrics:
     pos_rmse: float
     heading_rmse: float
     landmark_rmse: float
+    landmark_median: float
     landmark_errors: dict[int, float]
     converged: bool
     iterations: int
@@ -199,6 +200,7 @@ def run_batch(run: SimRun, initial: FilterTrace) -> BatchMetrics:
         sigma_bearing=cfg.sigma_bearing,
         initial_states=np.vstack([x0, initial.x]),
         initial_landmarks={k: m for k, (m, _) in initial.landmarks.items()},
+        max_iterations=100,
     )
     runtime = time.perf_counter() - start
     err = vehicle_errors(run, res.times[1:], res.states[1:])
@@ -208,6 +210,7 @@ def run_batch(run: SimRun, initial: FilterTrace) -> BatchMetrics:
         pos_rmse=float(np.sqrt(np.mean(pos_err**2))),
         heading_rmse=float(np.sqrt(np.mean(err[:, 0] ** 2))),
         landmark_rmse=float(np.sqrt(np.mean(np.square(list(lm_err.values()))))) if lm_err else math.nan,
+        landmark_median=float(np.median(list(lm_err.values()))) if lm_err else math.nan,
         landmark_errors=lm_err,
         converged=bool(res.converged),
         iterations=int(res.iterations),
