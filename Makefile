@@ -20,7 +20,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 demo: $(STAMP)
-	$(BIN)/bslam eval --runs 4 --scenarios webmap --out out/demo --name demo
+	$(BIN)/bslam demo
 
 # The committed Monte Carlo results (docs/results.md): 50 runs per scenario, ~30-40 min on 2 cores.
 results: $(STAMP)

@@ -1,22 +1,223 @@
-"""The ``bslam`` command."""
+"""The ``bslam`` command: run | sim | echo | record | replay | demo | config | health | eval."""
 from __future__ import annotations
 
 import argparse
+import json
+import logging
 import os
 import sys
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _overrides(args) -> dict:
+    """Flags of ``bslam run`` as configuration overrides (text, parsed like env variables)."""
+    o: dict = {}
+
+    def put(section, key, value):
+        if value is not None:
+            o.setdefault(section, {})[key] = value
+
+    put("zenoh", "listen", ",".join(args.listen) if args.listen else None)
+    put("zenoh", "connect", ",".join(args.connect) if args.connect else None)
+    put("zenoh", "vehicle", args.vehicle)
+    put("zenoh", "prefix", args.prefix)
+    put("zenoh", "config_file", args.zenoh_config)
+    put("zenoh", "mode", args.mode)
+    put("imu", "source", args.imu)
+    put("mavlink", "url", args.mavlink)
+    put("sim", "scenario", args.scenario)
+    put("sim", "seed", None if args.seed is None else str(args.seed))
+    put("sim", "speed", None if args.speed is None else str(args.speed))
+    put("sim", "epoch", None if args.epoch is None else str(args.epoch))
+    put("loop", "rate_hz", None if args.rate is None else str(args.rate))
+    put("loop", "latency", None if args.latency is None else str(args.latency))
+    put("initializer", "name", args.initializer)
+    for item in args.set or []:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot:
+            raise SystemExit(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        o.setdefault(section, {})[name] = value
+    return o
+
+
+def _add_run_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="TOML configuration file (see bslam config --print-defaults)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help=f"zenoh endpoint to listen on (default {DEFAULT_ENDPOINT}); repeatable")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="zenoh endpoint to connect to; repeatable")
+    p.add_argument("--mode", choices=("peer", "client", "router"))
+    p.add_argument("--zenoh-config", metavar="FILE", help="a full zenoh JSON5 configuration")
+    p.add_argument("--vehicle", help="vehicle id (default v1)")
+    p.add_argument("--prefix", help="key prefix (default bslam)")
+    p.add_argument("--imu", choices=("zenoh", "sim", "mavlink"), help="IMU source (default zenoh)")
+    p.add_argument("--mavlink", metavar="URL", help="pymavlink connection string for --imu mavlink")
+    p.add_argument("--scenario", help="simulator scenario for --imu sim")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--speed", type=float)
+    p.add_argument("--epoch", type=float)
+    p.add_argument("--rate", type=float, help="tick rate (Hz)")
+    p.add_argument("--latency", type=float, help="bearing latency accepted (s)")
+    p.add_argument("--initializer", help="constrained, parallax-threshold, first-pair, inverse-depth")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="any configuration key")
+    p.add_argument("--record", metavar="FILE", help="record every input to FILE while running")
+
+
+def _load_config(args):
+    from .config import ConfigError, load
+
+    try:
+        return load(args.config, overrides=_overrides(args))
+    except ConfigError as e:
+        raise SystemExit(f"bslam: configuration error: {e}") from None
+
+
+def _tool_zenoh(args) -> dict:
+    from .session import client_config
+
+    cfg = client_config(args.connect or [DEFAULT_ENDPOINT])
+    if getattr(args, "listen", None):
+        cfg["listen"] = args.listen
+    return cfg
+
+
+def _keys(args):
+    from .protocol import Keys
+
+    try:
+        return Keys(args.prefix, args.vehicle)
+    except ValueError as e:
+        raise SystemExit(f"bslam: {e}") from None
+
+
+def _add_tool_flags(p, listen=False):
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help=f"service endpoint (default {DEFAULT_ENDPOINT})")
+    if listen:
+        p.add_argument("--listen", action="append", metavar="ENDPOINT")
+    p.add_argument("--vehicle", default="v1")
+    p.add_argument("--prefix", default="bslam")
 
 
 def main(argv: list[str] | None = None) -> int:
     # One BLAS thread: the second core belongs to the event loop and the other processes.
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    argv = sys.argv[1:] if argv is None else argv
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(prog="bslam", description="bearing-only EKF-SLAM service and tools")
+    parser.add_argument("--log-level", default=os.environ.get("BSLAM_LOG_LEVEL", "INFO"))
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p_run = sub.add_parser("run", help="run the estimator service")
+    _add_run_flags(p_run)
+
+    p_sim = sub.add_parser("sim", help="publish a simulated vehicle's IMU, camera and truth")
+    _add_tool_flags(p_sim, listen=True)
+    p_sim.add_argument("--scenario", default="webmap")
+    p_sim.add_argument("--seed", type=int, default=0)
+    p_sim.add_argument("--speed", type=float, default=1.0, help="simulated seconds per second")
+    p_sim.add_argument("--epoch", type=float, default=0.0, help="clock value at simulated time 0 (s)")
+    p_sim.add_argument("--no-imu", action="store_true", help="publish the camera (and truth) only")
+    p_sim.add_argument("--no-camera", action="store_true", help="publish the IMU (and truth) only")
+    p_sim.add_argument("--linger", type=float, default=2.0, help="keep answering truth queries (s)")
+
+    p_echo = sub.add_parser("echo", help="print decoded messages on a key")
+    p_echo.add_argument("key")
+    _add_tool_flags(p_echo)
+    p_echo.add_argument("--count", type=int)
+    p_echo.add_argument("--raw", action="store_true", help="the message only, without its key")
+
+    p_rec = sub.add_parser("record", help="record every input on the wire")
+    p_rec.add_argument("file")
+    _add_tool_flags(p_rec)
+    p_rec.add_argument("--duration", type=float)
+
+    p_rep = sub.add_parser("replay", help="run the estimator on a recording")
+    p_rep.add_argument("file")
+    _add_run_flags(p_rep)
+    p_rep.add_argument("--out", help="write every output message (msgpack stream) to this file")
+
+    p_demo = sub.add_parser("demo", help="service + simulator + live view, then plots")
+    p_demo.add_argument("--scenario", default="webmap")
+    p_demo.add_argument("--seed", type=int, default=0)
+    p_demo.add_argument("--speed", type=float, default=8.0)
+    p_demo.add_argument("--duration", type=float, help="stop after this many wall seconds")
+    p_demo.add_argument("--port", type=int, default=0, help="loopback port (default: a free one)")
+    p_demo.add_argument("--out", default="out/demo")
+    p_demo.add_argument("--no-view", action="store_true", help="no live terminal view")
+
+    p_cfg = sub.add_parser("config", help="configuration")
+    p_cfg.add_argument("--print-defaults", action="store_true")
+    p_cfg.add_argument("--check", metavar="FILE", help="validate a configuration file")
+
+    p_health = sub.add_parser("health", help="exit 0 if the service answers")
+    _add_tool_flags(p_health)
+    p_health.add_argument("--timeout", type=float, default=2.0)
+
     from sim.evaluation import cli as eval_cli
 
     p_eval = sub.add_parser("eval", help="Monte Carlo evaluation of the initializers")
     eval_cli.add_arguments(p_eval)
+
     args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+    if args.command == "run":
+        import asyncio
+
+        from .loop import Service, install_signal_handlers
+
+        cfg = _load_config(args)
+
+        async def serve():
+            stop = asyncio.Event()
+            install_signal_handlers(stop)
+            await Service(cfg, record_path=args.record).run(stop)
+
+        try:
+            asyncio.run(serve())
+        except RuntimeError as e:
+            raise SystemExit(f"bslam: {e}") from None
+        return 0
+    if args.command == "sim":
+        from .tools import run_sim
+
+        return run_sim(_keys(args), _tool_zenoh(args), args.scenario, args.seed, args.speed, args.epoch,
+                       not args.no_imu, not args.no_camera, args.linger)
+    if args.command == "echo":
+        from .tools import echo
+
+        return echo(args.key, _tool_zenoh(args), args.count, args.raw)
+    if args.command == "record":
+        from .tools import record
+
+        return record(args.file, _keys(args), _tool_zenoh(args), args.duration)
+    if args.command == "replay":
+        from .tools import replay
+
+        result = replay(args.file, _load_config(args), args.out)
+        s = result["state"]
+        print(json.dumps({"inputs": result["inputs"], "t": s["t"], "x": s["x"], "y": s["y"], "psi": s["psi"],
+                          "landmarks": len(result["map"]["landmarks"]), "rejected": result["rejected"]}))
+        return 0
+    if args.command == "demo":
+        from .demo import run_demo
+
+        return run_demo(args)
+    if args.command == "config":
+        from .config import ConfigError, defaults_toml, load
+
+        if args.check:
+            try:
+                load(args.check, env={})
+            except ConfigError as e:
+                raise SystemExit(f"bslam: configuration error: {e}") from None
+            print(f"{args.check}: ok")
+            return 0
+        print(defaults_toml())
+        return 0
+    if args.command == "health":
+        from .tools import health
+
+        return health(_keys(args), _tool_zenoh(args), args.timeout)
     if args.command == "eval":
         return eval_cli.main(args, "bslam " + " ".join(argv))
     return 2

@@ -1,0 +1,244 @@
+"""The service configuration: embedded defaults, a TOML file, environment variables, flags.
+
+One schema below holds every key with its default, unit and meaning; ``bslam config
+--print-defaults`` prints it as TOML. Precedence: defaults < file < environment < flags.
+Environment variables are ``BSLAM_<SECTION>_<KEY>`` (e.g. ``BSLAM_ZENOH_LISTEN``), plus the
+short forms ``BSLAM_LISTEN``, ``BSLAM_CONNECT``, ``BSLAM_VEHICLE``, ``BSLAM_IMU``.
+A bad value fails at start with a message naming the key and the reason.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+from .estimator.filter import FilterConfig
+from .estimator.initializers import NAMES, make_initializer
+from .protocol import Keys, check_key_part
+
+
+class ConfigError(ValueError):
+    pass
+
+
+# section -> key -> (default, unit, meaning)
+SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
+    "zenoh": {
+        "mode": ("peer", "", "zenoh session mode: peer, client or router"),
+        "listen": (["tcp/127.0.0.1:7447"], "", "endpoints to listen on (a peer routes for its clients)"),
+        "connect": ([], "", "endpoints to connect to"),
+        "multicast_scouting": (False, "", "find peers by multicast (off: explicit endpoints only)"),
+        "config_file": ("", "", "a full zenoh JSON5 configuration; the keys above override it"),
+        "prefix": ("bslam", "", "first chunk(s) of every key"),
+        "vehicle": ("v1", "", "vehicle id: keys are <prefix>/<vehicle>/..."),
+    },
+    "loop": {
+        "rate_hz": (100.0, "Hz", "fixed-rate tick: inputs fused, state published"),
+        "map_rate_hz": (5.0, "Hz", "map publication rate"),
+        "diagnostics_rate_hz": (1.0, "Hz", "diagnostics publication rate"),
+        "latency": (0.15, "s", "a bearing frame up to this much older than the newest IMU sample is still fused at its own time"),
+        "max_future": (2.0, "s", "inputs further ahead of the newest IMU sample are rejected"),
+        "log_interval": (5.0, "s", "rejections are logged at most once per reason per interval"),
+    },
+    "imu": {
+        "source": ("zenoh", "", "zenoh (samples on <prefix>/<vehicle>/imu), sim (in-process simulator) or mavlink"),
+    },
+    "sim": {
+        "scenario": ("webmap", "", "scenario name or TOML path, for --imu sim and bslam sim"),
+        "seed": (0, "", "random seed of the simulated noise"),
+        "speed": (1.0, "", "simulated seconds per wall-clock second"),
+        "epoch": (0.0, "s", "the shared clock's value at simulated time 0"),
+    },
+    "mavlink": {
+        "url": ("udpin:0.0.0.0:14550", "", "pymavlink connection string"),
+    },
+    "filter": {
+        "gyro_density": (0.002, "rad/s/sqrt(Hz)", "gyro white-noise density"),
+        "accel_density": (0.01, "m/s^2/sqrt(Hz)", "accelerometer white-noise density"),
+        "sigma_bearing": (math.radians(1.0), "rad", "bearing noise when a frame gives no sigma"),
+        "gate": (6.63, "", "NIS gate per bearing (chi-square(1) 99%)"),
+        "max_landmarks": (1000, "", "map size the state is preallocated for"),
+        "max_clones": (96, "", "pose clones held by a delayed initializer at once"),
+        "max_dt": (0.5, "s", "longest IMU interval integrated in one step"),
+        "jacobians": ("fej", "", "fej (first-estimates) or standard"),
+        "x0": ([0.0, 0.0, 0.0, 0.0, 0.0], "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),
+        "sigma0": ([math.radians(0.1), 0.01, 0.01, 0.01, 0.01], "same", "initial standard deviations"),
+    },
+    "initializer": {
+        "name": ("constrained", "", "constrained, parallax-threshold, first-pair or inverse-depth"),
+        "params": ({}, "", "overrides of the initializer's parameters (see docs/estimator.md)"),
+    },
+}
+
+SHORT_ENV = {
+    "BSLAM_LISTEN": ("zenoh", "listen"),
+    "BSLAM_CONNECT": ("zenoh", "connect"),
+    "BSLAM_VEHICLE": ("zenoh", "vehicle"),
+    "BSLAM_IMU": ("imu", "source"),
+}
+
+
+def defaults() -> dict:
+    return {s: {k: json.loads(json.dumps(v[0])) for k, v in keys.items()} for s, keys in SCHEMA.items()}
+
+
+def _coerce(section: str, key: str, value: Any, from_text: bool = False):
+    """Check ``value`` against the default's type; text (env, flags) is parsed first."""
+    default = SCHEMA[section][key][0]
+    name = f"{section}.{key}"
+    if from_text and isinstance(value, str) and not isinstance(default, str):
+        if isinstance(default, list) and not value.strip().startswith("["):
+            value = [v for v in value.split(",") if v]
+        else:
+            try:
+                value = json.loads(value.lower() if isinstance(default, bool) else value)
+            except json.JSONDecodeError:
+                raise ConfigError(f"{name}: cannot parse {value!r}") from None
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if ok:
+            value = float(value)
+            if not math.isfinite(value):
+                raise ConfigError(f"{name}: must be finite, got {value}")
+    elif isinstance(default, list):
+        ok = isinstance(value, list)
+    elif isinstance(default, dict):
+        ok = isinstance(value, dict)
+    else:
+        ok = isinstance(value, str)
+    if not ok:
+        raise ConfigError(f"{name}: expected {type(default).__name__}, got {value!r}")
+    return value
+
+
+def merge(cfg: dict, updates: dict, origin: str, from_text: bool = False) -> None:
+    for section, table in updates.items():
+        if section not in SCHEMA:
+            raise ConfigError(f"{section}: unknown section ({origin}); known: {', '.join(SCHEMA)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{section}: expected a table ({origin})")
+        for key, value in table.items():
+            if key not in SCHEMA[section]:
+                raise ConfigError(f"{section}.{key}: unknown key ({origin})")
+            cfg[section][key] = _coerce(section, key, value, from_text)
+
+
+def load(path: str | None = None, env: dict | None = None, overrides: dict | None = None) -> "ServiceConfig":
+    cfg = defaults()
+    if path:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file {path}: not found") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {path}: {e}") from None
+        merge(cfg, data, path)
+    env = os.environ if env is None else env
+    from_env: dict = {}
+    for var, (section, key) in SHORT_ENV.items():
+        if var in env:
+            from_env.setdefault(section, {})[key] = env[var]
+    for section, keys in SCHEMA.items():
+        for key in keys:
+            var = f"BSLAM_{section.upper()}_{key.upper()}"
+            if var in env:
+                from_env.setdefault(section, {})[key] = env[var]
+    merge(cfg, from_env, "environment", from_text=True)
+    if overrides:
+        merge(cfg, overrides, "command line", from_text=True)
+    return ServiceConfig.from_dict(cfg)
+
+
+@dataclass
+class ServiceConfig:
+    raw: dict
+    keys: Keys
+    filter: FilterConfig
+
+    @classmethod
+    def from_dict(cls, cfg: dict) -> "ServiceConfig":
+        z, lp, f, ini = cfg["zenoh"], cfg["loop"], cfg["filter"], cfg["initializer"]
+        if z["mode"] not in ("peer", "client", "router"):
+            raise ConfigError(f"zenoh.mode: must be peer, client or router, got {z['mode']!r}")
+        for k in ("listen", "connect"):
+            for e in z[k]:
+                if not isinstance(e, str) or "/" not in e:
+                    raise ConfigError(f"zenoh.{k}: {e!r} is not an endpoint like tcp/127.0.0.1:7447")
+        try:
+            keys = Keys(check_key_part("zenoh.prefix", z["prefix"]), check_key_part("zenoh.vehicle", z["vehicle"]))
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        for k in ("rate_hz", "map_rate_hz", "diagnostics_rate_hz"):
+            if not 0.1 <= lp[k] <= 1000:
+                raise ConfigError(f"loop.{k}: must be in [0.1, 1000] Hz, got {lp[k]}")
+        if lp["latency"] < 0 or lp["latency"] > 5:
+            raise ConfigError(f"loop.latency: must be in [0, 5] s, got {lp['latency']}")
+        if cfg["imu"]["source"] not in ("zenoh", "sim", "mavlink"):
+            raise ConfigError(f"imu.source: must be zenoh, sim or mavlink, got {cfg['imu']['source']!r}")
+        if cfg["sim"]["speed"] <= 0:
+            raise ConfigError(f"sim.speed: must be > 0, got {cfg['sim']['speed']}")
+        try:
+            fc = FilterConfig(
+                imu_density=(f["gyro_density"], f["accel_density"], f["accel_density"]),
+                sigma_bearing=f["sigma_bearing"],
+                gate=f["gate"],
+                max_landmarks=f["max_landmarks"],
+                max_clones=f["max_clones"],
+                max_dt=f["max_dt"],
+                x0=tuple(f["x0"]),
+                P0_sigma=tuple(f["sigma0"]),
+                jacobians=f["jacobians"],
+            )
+            fc.validate()
+        except (ValueError, TypeError) as e:
+            raise ConfigError(f"filter: {e}") from None
+        if ini["name"] not in NAMES:
+            raise ConfigError(f"initializer.name: unknown {ini['name']!r}; choose one of {', '.join(NAMES)}")
+        try:
+            make_initializer(ini["name"], **ini["params"])
+        except ValueError as e:
+            raise ConfigError(f"initializer.params: {e}") from None
+        return cls(cfg, keys, fc)
+
+    def section(self, name: str) -> dict:
+        return self.raw[name]
+
+    def make_initializer(self):
+        return make_initializer(self.raw["initializer"]["name"], **self.raw["initializer"]["params"])
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, dict):
+        return "{}" if not v else "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return str(v)
+
+
+def defaults_toml() -> str:
+    lines = ["# bearing-slam service configuration: every key with its default.", ""]
+    for section, keys in SCHEMA.items():
+        lines.append(f"[{section}]")
+        for key, (value, unit, meaning) in keys.items():
+            u = f" [{unit}]" if unit else ""
+            lines.append(f"{key} = {_toml_value(value)}  # {meaning}{u}")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,192 @@
+"""The service process: an asyncio fixed-rate tick around the engine, talking zenoh.
+
+Each tick takes the input records the drivers collected, ingests them in order, publishes the
+state (every tick), the per-measurement status records, the map and the diagnostics (at their
+own rates), and answers queued queries. zenoh callbacks only hand data over; all zenoh calls
+are made here, on the loop.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import time
+from collections import deque
+
+from drivers.base import Inbox
+
+from . import protocol
+from .config import ServiceConfig
+from .engine import Engine
+from .recording import Recorder
+from .session import open_session
+
+log = logging.getLogger("bslam")
+
+
+def make_imu_driver(cfg: ServiceConfig, session, inbox):
+    source = cfg.section("imu")["source"]
+    if source == "zenoh":
+        from drivers.zenoh_imu import ZenohImuDriver
+
+        return ZenohImuDriver(session, cfg.keys, inbox)
+    if source == "sim":
+        from drivers.sim_source import SimImuDriver
+
+        s = cfg.section("sim")
+        return SimImuDriver(inbox, s["scenario"], s["seed"], s["speed"], s["epoch"])
+    raise RuntimeError(f"imu.source {source!r}: not available in this version")
+
+
+class Service:
+    def __init__(self, cfg: ServiceConfig, record_path: str | None = None, session=None):
+        self.cfg = cfg
+        self.engine = Engine(cfg)
+        self._own_session = session is None
+        self.session = session
+        self.record_path = record_path
+        self.recorder: Recorder | None = None
+        self.ticks = 0
+        self.deadline_misses = 0
+        self.max_tick_s = 0.0
+        self._queries: deque = deque()
+        self._latest: dict[str, bytes] = {}
+        self.started = asyncio.Event()
+        self.stop_event: asyncio.Event | None = None
+
+    # --- zenoh side --------------------------------------------------------------------------
+    def _open(self) -> None:
+        from drivers.zenoh_camera import ZenohCameraDriver
+
+        if self.session is None:
+            self.session = open_session(self.cfg.section("zenoh"))
+        k = self.cfg.keys
+        s = self.session
+        self.inbox = Inbox()  # the one input stream, in arrival order
+        self.imu = make_imu_driver(self.cfg, s, self.inbox)
+        self.camera = ZenohCameraDriver(s, k, self.inbox)
+        self.pubs = {name: s.declare_publisher(getattr(k, name)) for name in ("state", "map", "diagnostics", "status")}
+        self.queryables = [
+            s.declare_queryable(k.state, self._on_query, complete=True),
+            s.declare_queryable(k.map, self._on_query, complete=True),
+        ]
+        self.token = s.liveliness().declare_token(k.alive)  # keep referenced: dropping undeclares it
+        if self.record_path:
+            self.recorder = Recorder(self.record_path, {"keys": [k.prefix, k.vehicle]})
+
+    def _on_query(self, query) -> None:
+        self._queries.append(query)  # answered on the loop
+
+    def _publish(self, name: str, msg: dict) -> None:
+        payload = protocol.pack(msg)
+        if name in ("state", "map"):
+            self._latest[name] = payload
+        self.pubs[name].put(payload)
+
+    def _answer_queries(self) -> None:
+        k = self.cfg.keys
+        while self._queries:
+            q = self._queries.popleft()
+            key = str(q.key_expr)
+            name = "state" if key == k.state else "map" if key == k.map else None
+            if name and name not in self._latest:
+                self._latest[name] = protocol.pack(
+                    self.engine.state_message() if name == "state" else self.engine.map_message()
+                )
+            try:
+                if name:
+                    q.reply(getattr(k, name), self._latest[name])
+            finally:
+                q.drop()
+
+    # --- the tick ----------------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        eng = self.engine
+        self.imu.pump()
+        self.camera.pump()
+        for kind, payload in self.inbox.drain():
+            if self.recorder:
+                self.recorder.write(kind, payload)
+            eng.ingest(kind, payload)
+        for r in eng.take_results():
+            self._publish("status", protocol.status_message(r.t, r.statuses))
+        self._publish("state", eng.state_message())
+        if now >= self._next_map:
+            self._publish("map", eng.map_message())
+            self._next_map = now + 1.0 / self.cfg.section("loop")["map_rate_hz"]
+        if now >= self._next_diag:
+            self._publish("diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats()))
+            self._next_diag = now + 1.0 / self.cfg.section("loop")["diagnostics_rate_hz"]
+        self._answer_queries()
+
+    def loop_stats(self) -> dict:
+        elapsed = max(time.monotonic() - self._t_start, 1e-9)
+        return {
+            "rate_hz": round(self.ticks / elapsed, 2),
+            "target_hz": self.cfg.section("loop")["rate_hz"],
+            "ticks": self.ticks,
+            "deadline_misses": self.deadline_misses,
+            "max_tick_ms": round(1000 * self.max_tick_s, 3),
+        }
+
+    def input_stats(self) -> dict:
+        return {self.imu.name: self.imu.stats(), self.camera.name: self.camera.stats(), "inbox": dict(self.inbox.counters)}
+
+    async def run(self, stop: asyncio.Event | None = None) -> None:
+        loop = asyncio.get_running_loop()
+        self.stop_event = stop = stop or asyncio.Event()
+        self._open()
+        period = 1.0 / self.cfg.section("loop")["rate_hz"]
+        self._t_start = time.monotonic()
+        self._next_map = self._next_diag = 0.0
+        next_tick = loop.time()
+        self.started.set()
+        log.info("bslam running: vehicle %s, imu %s", self.cfg.keys.vehicle, self.imu.name)
+        try:
+            while not stop.is_set():
+                delay = next_tick - loop.time()
+                if delay > 0:
+                    try:
+                        await asyncio.wait_for(stop.wait(), timeout=delay)
+                        break
+                    except asyncio.TimeoutError:
+                        pass
+                now = loop.time()
+                if now - next_tick > period:
+                    # Late by more than a whole period: count it and start afresh from now,
+                    # rather than firing a burst of catch-up ticks.
+                    self.deadline_misses += 1
+                    next_tick = now
+                t0 = time.perf_counter()
+                self.tick(time.monotonic())
+                dt = time.perf_counter() - t0
+                self.max_tick_s = max(self.max_tick_s, dt)
+                self.ticks += 1
+                next_tick += period
+        finally:
+            self._shutdown()
+
+    def _shutdown(self) -> None:
+        try:
+            if self.session is not None and hasattr(self, "pubs"):
+                self.engine.take_results()
+                self._publish("state", self.engine.state_message())
+                self._publish("map", self.engine.map_message())
+                self._publish("diagnostics", self.engine.diagnostics(self.loop_stats(), self.input_stats()))
+        finally:
+            if self.recorder:
+                self.recorder.close()
+            for d in ("imu", "camera"):
+                if hasattr(self, d):
+                    getattr(self, d).close()
+            if hasattr(self, "token"):
+                self.token.undeclare()
+            if self._own_session and self.session is not None:
+                self.session.close()
+            log.info("bslam stopped after %d ticks", self.ticks)
+
+
+def install_signal_handlers(stop: asyncio.Event) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)

@@ -1,0 +1,241 @@
+"""The wire format: keys and msgpack payloads, shared by drivers, publisher and tools.
+
+Every decoder validates fully and raises ``ProtocolError`` with a short ``reason`` (used as the
+rejection counter's name) and a message naming the field. See docs/protocol.md.
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import msgpack
+
+from .estimator.angles import wrap
+from .samples import MAX_BEARINGS_PER_FRAME, BearingFrame, ImuSample, SampleError
+
+VERSION = 1
+#: An input payload larger than this is refused before it is parsed.
+MAX_PAYLOAD_BYTES = 256 * 1024
+#: IMU samples in one batch message, at most.
+MAX_IMU_BATCH = 1000
+
+_KEY_PART = re.compile(r"^[A-Za-z0-9_\-.]+$")
+
+
+class ProtocolError(ValueError):
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def check_key_part(name: str, value: str) -> str:
+    """A prefix or vehicle id: one or more key chunks of safe characters (no wildcards, no @)."""
+    chunks = value.split("/")
+    if not value or any(not _KEY_PART.match(c) for c in chunks):
+        raise ValueError(f"{name}: {value!r} is not a valid key part (letters, digits, _ - . and /)")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    prefix: str = "bslam"
+    vehicle: str = "v1"
+
+    def __post_init__(self) -> None:
+        check_key_part("prefix", self.prefix)
+        check_key_part("vehicle", self.vehicle)
+
+    def _k(self, leaf: str) -> str:
+        return f"{self.prefix}/{self.vehicle}/{leaf}"
+
+    @property
+    def imu(self) -> str:
+        return self._k("imu")
+
+    @property
+    def bearings(self) -> str:
+        return self._k("bearings")
+
+    @property
+    def state(self) -> str:
+        return self._k("state")
+
+    @property
+    def map(self) -> str:
+        return self._k("map")
+
+    @property
+    def diagnostics(self) -> str:
+        return self._k("diagnostics")
+
+    @property
+    def status(self) -> str:
+        return self._k("status")
+
+    @property
+    def alive(self) -> str:
+        return self._k("alive")
+
+    @property
+    def truth(self) -> str:
+        return self._k("truth")
+
+    @property
+    def truth_map(self) -> str:
+        return self._k("truth/map")
+
+
+def pack(obj) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def unpack(payload: bytes):
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("too_large", f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=True, max_array_len=100_000)
+    except Exception as e:  # msgpack raises several unrelated types
+        raise ProtocolError("not_msgpack", f"not a msgpack payload: {type(e).__name__}") from None
+
+
+def _map(obj, what: str) -> dict:
+    if not isinstance(obj, dict):
+        raise ProtocolError("bad_type", f"{what}: expected a map, got {type(obj).__name__}")
+    return obj
+
+
+def _field(d: dict, name: str, what: str, optional: bool = False):
+    if name not in d:
+        if optional:
+            return None
+        raise ProtocolError("missing_field", f"{what}: missing field {name!r}")
+    return d[name]
+
+
+def _number(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ProtocolError("bad_type", f"{name}: expected a number, got {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ProtocolError("non_finite", f"{name}: must be finite, got {v}")
+    return v
+
+
+def decode_imu(payload: bytes) -> list[ImuSample]:
+    """``{"t", "wz", "fx", "fy"}`` or ``{"batch": [[t, wz, fx, fy], ...]}`` -> samples."""
+    d = _map(unpack(payload), "imu")
+    try:
+        if "batch" in d:
+            rows = d["batch"]
+            if not isinstance(rows, list):
+                raise ProtocolError("bad_type", "imu.batch: expected a list")
+            if not rows:
+                raise ProtocolError("bad_value", "imu.batch: empty")
+            if len(rows) > MAX_IMU_BATCH:
+                raise ProtocolError("too_large", f"imu.batch: {len(rows)} samples exceed {MAX_IMU_BATCH}")
+            out = []
+            for i, row in enumerate(rows):
+                if not isinstance(row, list) or len(row) != 4:
+                    raise ProtocolError("bad_type", f"imu.batch[{i}]: expected [t, wz, fx, fy]")
+                out.append(ImuSample(*(_number(v, f"imu.batch[{i}][{j}]") for j, v in enumerate(row))))
+            return out
+        return [ImuSample(*(_number(_field(d, k, "imu"), f"imu.{k}") for k in ("t", "wz", "fx", "fy")))]
+    except SampleError as e:
+        raise ProtocolError("bad_value", str(e)) from None
+
+
+def encode_imu(samples: list[ImuSample]) -> bytes:
+    if len(samples) == 1:
+        s = samples[0]
+        return pack({"t": s.t, "wz": s.wz, "fx": s.fx, "fy": s.fy})
+    return pack({"batch": [[s.t, s.wz, s.fx, s.fy] for s in samples]})
+
+
+def decode_bearings(payload: bytes) -> BearingFrame:
+    """``{"t", "pan", "sigma"?, "obs": [[id, bearing], ...]}`` -> a frame."""
+    d = _map(unpack(payload), "bearings")
+    t = _number(_field(d, "t", "bearings"), "bearings.t")
+    pan = _number(_field(d, "pan", "bearings"), "bearings.pan")
+    sigma = _field(d, "sigma", "bearings", optional=True)
+    sigma = None if sigma is None else _number(sigma, "bearings.sigma")
+    obs = _field(d, "obs", "bearings")
+    if not isinstance(obs, list):
+        raise ProtocolError("bad_type", "bearings.obs: expected a list of [id, bearing]")
+    if len(obs) > MAX_BEARINGS_PER_FRAME:
+        raise ProtocolError("too_large", f"bearings.obs: {len(obs)} exceed {MAX_BEARINGS_PER_FRAME}")
+    for i, pair in enumerate(obs):
+        if not isinstance(pair, list) or len(pair) != 2:
+            raise ProtocolError("bad_type", f"bearings.obs[{i}]: expected [id, bearing]")
+        if not isinstance(pair[1], (int, float)) or isinstance(pair[1], bool):
+            raise ProtocolError("bad_type", f"bearings.obs[{i}]: bearing must be a number")
+        if isinstance(pair[1], float) and not math.isfinite(pair[1]):
+            raise ProtocolError("non_finite", f"bearings.obs[{i}]: bearing must be finite")
+    try:
+        return BearingFrame(t, pan, tuple((p[0], float(p[1])) for p in obs), sigma)
+    except SampleError as e:
+        raise ProtocolError("bad_value", str(e)) from None
+
+
+def encode_bearings(frame: BearingFrame) -> bytes:
+    d = {"t": frame.t, "pan": frame.pan, "obs": [[i, z] for i, z in frame.obs]}
+    if frame.sigma is not None:
+        d["sigma"] = frame.sigma
+    return pack(d)
+
+
+# --- outputs -----------------------------------------------------------------------------------
+
+
+def state_message(t, seq: int, xv, P, status: str) -> dict:
+    """Vehicle state; ``cov`` is the 5x5 covariance row-major in the order [psi, vx, vy, x, y]."""
+    return {
+        "v": VERSION,
+        "t": t,
+        "seq": seq,
+        "psi": wrap(float(xv[0])),  # heading wrapped to (-pi, pi]
+        "vx": float(xv[1]),
+        "vy": float(xv[2]),
+        "x": float(xv[3]),
+        "y": float(xv[4]),
+        "cov": [float(c) for c in P.reshape(-1)],
+        "status": status,
+    }
+
+
+def map_message(t, seq: int, landmarks: dict, pending: list) -> dict:
+    """Mapped landmarks ``[id, x, y, sxx, sxy, syy]`` and those still being initialized
+    ``[id, sightings, x, y]`` (x, y null while no pair is admissible yet)."""
+    lms = [
+        [int(i), float(m[0]), float(m[1]), float(C[0, 0]), float(C[0, 1]), float(C[1, 1])]
+        for i, (m, C) in sorted(landmarks.items())
+    ]
+    cands = [
+        [int(p.source_id), int(p.sightings)]
+        + ([None, None] if p.point is None else [float(p.point[0]), float(p.point[1])])
+        for p in pending
+    ]
+    return {"v": VERSION, "t": t, "seq": seq, "landmarks": lms, "initializing": cands}
+
+
+def status_message(t, statuses) -> dict:
+    """One record per bearing of a fused frame: [id, kind, innovation, variance, nis,
+    test_ratio, fused, reason] (NaN where not applicable)."""
+    return {
+        "v": VERSION,
+        "t": t,
+        "fields": ["id", "kind", "innovation", "variance", "nis", "test_ratio", "fused", "reason"],
+        "records": [
+            [s.source_id, s.kind, s.innovation, s.innovation_variance, s.nis, s.test_ratio, s.fused, s.reason]
+            for s in statuses
+        ],
+    }
+
+
+def truth_message(t, xv) -> dict:
+    return {"v": VERSION, "t": t, "psi": float(xv[0]), "vx": float(xv[1]), "vy": float(xv[2]),
+            "x": float(xv[3]), "y": float(xv[4])}
+
+
+def truth_map_message(landmarks: dict) -> dict:
+    return {"v": VERSION, "landmarks": [[int(i), float(p[0]), float(p[1])] for i, p in sorted(landmarks.items())]}
