@@ -72,10 +72,21 @@ def _load_config(args):
         raise SystemExit(f"bslam: configuration error: {e}") from None
 
 
+def _default_connect() -> list[str]:
+    """Where a tool finds the service: BSLAM_CONNECT, else BSLAM_LISTEN (a wildcard host becomes
+    loopback, as inside the service's own container), else the default endpoint."""
+    if os.environ.get("BSLAM_CONNECT"):
+        return [e for e in os.environ["BSLAM_CONNECT"].split(",") if e]
+    listen = [e for e in os.environ.get("BSLAM_LISTEN", "").split(",") if e]
+    if listen:
+        return [e.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for e in listen]
+    return [DEFAULT_ENDPOINT]
+
+
 def _tool_zenoh(args) -> dict:
     from .session import client_config
 
-    cfg = client_config(args.connect or [DEFAULT_ENDPOINT])
+    cfg = client_config(args.connect or _default_connect())
     if getattr(args, "listen", None):
         cfg["listen"] = args.listen
     return cfg
@@ -94,7 +105,7 @@ def _add_tool_flags(p, listen=False):
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help=f"service endpoint (default {DEFAULT_ENDPOINT})")
     if listen:
         p.add_argument("--listen", action="append", metavar="ENDPOINT")
-    p.add_argument("--vehicle", default="v1")
+    p.add_argument("--vehicle", default=os.environ.get("BSLAM_VEHICLE", "v1"))
     p.add_argument("--prefix", default="bslam")
 
 

@@ -101,10 +101,13 @@ class FusionBuffer:
         xv = filt.state.x[: vehicle.N_VEHICLE].copy()
         P = filt.state.P_vehicle.copy()
         t = filt.t
+        pending = list(self._imu)
         if t is None:
-            return None, xv, P
+            if not pending:
+                return None, xv, P
+            t = pending.pop(0).t  # the first sample starts the clock, as it will in the filter
         density = filt.propagator.imu_density
-        for s in self._imu:
+        for s in pending:
             dt = s.t - t
             if dt <= 0.0 or dt > filt.config.max_dt:
                 continue

@@ -190,3 +190,34 @@ def test_printed_defaults_are_a_valid_configuration(tmp_path):
     path.write_text(out)
     assert config.load(str(path), env={}).raw == config.defaults()
     assert "[rad/s/sqrt(Hz)]" in out and "[s]" in out  # units are printed
+
+
+@pytest.mark.asyncio
+async def test_garbage_on_the_wire_is_counted_and_the_service_lives_on(endpoint):
+    cfg = service_config(endpoint)
+    svc = Service(cfg)
+    stop = asyncio.Event()
+    task = asyncio.create_task(svc.run(stop))
+    await asyncio.wait_for(svc.started.wait(), 10)
+    client = open_session(client_config([endpoint]))
+    keys = cfg.keys
+    try:
+        good = [protocol.ImuSample(0.01 * (k + 1), 0.0, 0.2, 0.0) for k in range(20)]
+        client.put(keys.imu, protocol.encode_imu(good))
+        garbage = [b"", b"\xc1", b"\x93\x01\x02", protocol.pack({"t": float("nan"), "wz": 0, "fx": 0, "fy": 0}),
+                   protocol.pack({"batch": [[0.5, 1, 2]]}), b"\xff" * 300_000]
+        for g in garbage:
+            client.put(keys.imu, g)
+            client.put(keys.bearings, g)
+        client.put(keys.bearings, protocol.pack({"t": 0.1, "pan": 0.0, "obs": [[1, "x"]]}))
+        await asyncio.sleep(0.5)
+        (state,) = await get(client, keys.state)
+        assert state["status"] == "dead_reckoning" and state["t"] == pytest.approx(0.2)
+        rejected = svc.engine.rejected
+        assert sum(v for k, v in rejected.items() if k.startswith("imu:")) == len(garbage)
+        assert sum(v for k, v in rejected.items() if k.startswith("bearings:")) == len(garbage) + 1
+        assert not task.done()
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 10)
+        client.close()
