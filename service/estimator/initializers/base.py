@@ -44,6 +44,17 @@ class InitRecord:
     trigger: str  # what decided it: "quality", "threshold", "lost", "max_wait", "linearity"
 
 
+def require_positive_fields(params) -> None:
+    """Every field of a parameters dataclass must be a finite number > 0."""
+    from dataclasses import fields
+    import math
+
+    for f in fields(params):
+        v = getattr(params, f.name)
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"initializer.{f.name}: must be finite and > 0, got {v!r}")
+
+
 class Initializer(ABC):
     name: str = "?"
 

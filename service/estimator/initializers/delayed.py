@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,7 +25,7 @@ from ..angles import wrap
 from ..triangulation import Intersection, intersect
 from ..updater import MeasurementStatus
 from ..vehicle import POSE
-from .base import InitRecord, Initializer, Pending
+from .base import InitRecord, Initializer, Pending, require_positive_fields
 
 NAN = float("nan")
 
@@ -68,10 +68,7 @@ class DelayedParams:
     max_wait: float = 30.0
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"initializer.{f.name}: must be finite and > 0, got {v!r}")
+        require_positive_fields(self)
         if self.alpha_min >= math.pi / 2:
             raise ValueError("initializer.alpha_min: must be below pi/2")
         if self.r_min >= self.r_max:

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -10,7 +10,7 @@ from .. import inverse_depth as idp
 from ..angles import wrap
 from ..updater import Row
 from ..vehicle import POSE
-from .base import InitRecord, Initializer, Pending
+from .base import InitRecord, Initializer, Pending, require_positive_fields
 
 
 @dataclass(frozen=True)
@@ -23,10 +23,7 @@ class InverseDepthParams:
     linearity_threshold: float = 0.1
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"initializer.{f.name}: must be finite and > 0, got {v!r}")
+        require_positive_fields(self)
 
 
 class InverseDepthInitializer(Initializer):
