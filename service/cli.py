@@ -129,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     p_sim.add_argument("--no-imu", action="store_true", help="publish the camera (and truth) only")
     p_sim.add_argument("--no-camera", action="store_true", help="publish the IMU (and truth) only")
     p_sim.add_argument("--linger", type=float, default=2.0, help="keep answering truth queries (s)")
+    p_sim.add_argument("--mavlink", metavar="URL", help="also be the autopilot: serve the IMU over MAVLink here (e.g. tcpin:127.0.0.1:5760); the zenoh IMU is then off")
+    p_sim.add_argument("--mavlink-out", metavar="URL", help="and send MAVLink to this address too (e.g. udpout:127.0.0.1:14550)")
 
     p_echo = sub.add_parser("echo", help="print decoded messages on a key")
     p_echo.add_argument("key")
@@ -192,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         from .tools import run_sim
 
         return run_sim(_keys(args), _tool_zenoh(args), args.scenario, args.seed, args.speed, args.epoch,
-                       not args.no_imu, not args.no_camera, args.linger)
+                       not args.no_imu, not args.no_camera, args.linger, args.mavlink, args.mavlink_out)
     if args.command == "echo":
         from .tools import echo
 

@@ -58,7 +58,11 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "epoch": (0.0, "s", "the shared clock's value at simulated time 0"),
     },
     "mavlink": {
-        "url": ("udpin:0.0.0.0:14550", "", "pymavlink connection string"),
+        "url": ("udpin:0.0.0.0:14550", "", "pymavlink connection string (udpin:, tcp:, serial device, .tlog file)"),
+        "rate_hz": (100.0, "Hz", "IMU rate asked of the autopilot"),
+        "system_id": (1, "", "the autopilot's MAVLink system id; other systems are ignored and counted"),
+        "fallback_after": (3.0, "s", "without HIGHRES_IMU this long, ask for SCALED_IMU, then RAW_IMU"),
+        "odometry_rate_hz": (0.0, "Hz", "send the estimate back as ODOMETRY at this rate (0: off)"),
     },
     "filter": {
         "gyro_density": (0.002, "rad/s/sqrt(Hz)", "gyro white-noise density"),

@@ -35,7 +35,13 @@ def make_imu_driver(cfg: ServiceConfig, session, inbox):
 
         s = cfg.section("sim")
         return SimImuDriver(inbox, s["scenario"], s["seed"], s["speed"], s["epoch"])
-    raise RuntimeError(f"imu.source {source!r}: not available in this version")
+    if source == "mavlink":
+        from drivers.mavlink_imu import MavlinkImuDriver
+
+        m = cfg.section("mavlink")
+        return MavlinkImuDriver(inbox, m["url"], rate_hz=m["rate_hz"], fallback_after=m["fallback_after"],
+                                odometry_rate_hz=m["odometry_rate_hz"], system_id=m["system_id"])
+    raise RuntimeError(f"imu.source {source!r}: unknown")
 
 
 class Service:
@@ -111,6 +117,10 @@ class Service:
         for r in eng.take_results():
             self._publish("status", protocol.status_message(r.t, r.statuses))
         self._publish("state", eng.state_message())
+        if getattr(self.imu, "odometry_rate_hz", 0) > 0:
+            t, xv, P = eng.fusion.output()
+            if t is not None:
+                self.imu.set_estimate(t, xv, P)
         if now >= self._next_map:
             self._publish("map", eng.map_message())
             self._next_map = now + 1.0 / self.cfg.section("loop")["map_rate_hz"]

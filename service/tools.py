@@ -26,12 +26,26 @@ def _jsonable(obj):
 
 
 def run_sim(keys: Keys, zenoh_cfg: dict, scenario: str, seed: int, speed: float, epoch: float,
-            imu: bool, camera: bool, linger: float) -> int:
+            imu: bool, camera: bool, linger: float, mavlink: str | None = None,
+            mavlink_out: str | None = None) -> int:
+    """The simulated vehicle: IMU and camera on zenoh, or (``mavlink``) the IMU as an autopilot
+    speaking MAVLink and the camera on zenoh, both on the host's Unix clock."""
     from sim.publishers import SimPublisher
     from sim.simulate import simulate
 
     run = simulate(scenario, seed)
     session = open_session(zenoh_cfg)
+    vehicle = None
+    if mavlink:
+        from sim.mavlink_vehicle import MavlinkVehicle
+
+        if speed != 1.0:
+            raise SystemExit("bslam sim: --mavlink runs in real time (the autopilot clock is real time)")
+        vehicle = MavlinkVehicle(run, listen=mavlink, udp_out=mavlink_out)
+        imu = False
+        # Camera stamps on the host clock, where the driver maps autopilot time; simulated time 0
+        # comes after the vehicle's hold at rest.
+        epoch = time.time() + vehicle.hold
     pub = SimPublisher(session, keys, run, speed, epoch, imu=imu, camera=camera)
 
     async def main():
@@ -39,12 +53,19 @@ def run_sim(keys: Keys, zenoh_cfg: dict, scenario: str, seed: int, speed: float,
         from .loop import install_signal_handlers
 
         install_signal_handlers(stop)
-        await pub.run_realtime(stop, linger=linger)
+        if vehicle is None:
+            await pub.run_realtime(stop, linger=linger)
+        else:
+            from sim.mavlink_vehicle import run_with_camera
+
+            await run_with_camera(vehicle, pub, stop)
 
     try:
         asyncio.run(main())
     finally:
         pub.close()
+        if vehicle is not None:
+            vehicle.close()
         session.close()
     print(f"sim {scenario} seed {seed}: sent {pub.sent}", file=sys.stderr)
     return 0

@@ -1,0 +1,143 @@
+"""A simulated vehicle that speaks MAVLink on the wire as ArduPilot SITL does.
+
+It serves ``tcpin`` (ArduPilot SITL's 5760) and can also send to a UDP address (14550), sends a
+heartbeat and SYSTEM_TIME at 1 Hz, streams HIGHRES_IMU, SCALED_IMU, RAW_IMU and ATTITUDE at the
+rates asked with MAV_CMD_SET_MESSAGE_INTERVAL (answering COMMAND_ACK), and answers TIMESYNC. Its
+IMU is the simulator's (the same truth the camera publisher uses), in FRD: ``yacc = -fy``,
+``zgyro = -wz``, ``zacc = -g``. Like a SITL vehicle on the ground before it is armed, it first
+sits at rest for ``hold`` seconds (at the scenario's start pose), so that an estimator started
+with it begins at rest; simulated time 0 is the end of the hold. Boot time counts from the start.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+M = mavutil.mavlink
+G = 9.80665
+DEFAULT_INTERVALS_US = {  # what streams before anyone asks (ArduPilot sends RAW_IMU by default)
+    M.MAVLINK_MSG_ID_RAW_IMU: 100_000,
+    M.MAVLINK_MSG_ID_ATTITUDE: 100_000,
+}
+
+
+class MavlinkVehicle:
+    def __init__(self, run, listen: str = "tcpin:127.0.0.1:5760", udp_out: str | None = None,
+                 system_id: int = 1, speed: float = 1.0, boot_offset: float = 12.0, hold: float = 3.0,
+                 highres: bool = True, clock=time.monotonic):
+        self.run, self.speed, self.boot_offset = run, float(speed), float(boot_offset)
+        self.hold = float(hold)
+        self._rest_k = 0
+        self.system_id = system_id
+        self.highres = highres  # False: an autopilot without HIGHRES_IMU (refuses the request)
+        self.clock = clock
+        self.links = [mavutil.mavlink_connection(listen, source_system=system_id, source_component=1)]
+        if udp_out:
+            self.links.append(mavutil.mavlink_connection(udp_out, source_system=system_id, source_component=1))
+        self.intervals = dict(DEFAULT_INTERVALS_US)
+        self._next_send: dict[int, float] = {}
+        self._start = None
+        self._i = 0
+        self._next_1hz = 0.0
+        self.sent: dict[str, int] = {}
+
+    def boot_time(self, sim_t: float) -> float:
+        return sim_t + self.hold + self.boot_offset
+
+    def step(self) -> bool:
+        """Send what is due and answer requests; False once the run is over."""
+        now = self.clock()
+        if self._start is None:
+            self._start = now
+        sim_t = (now - self._start) * self.speed - self.hold
+        for link in self.links:
+            while True:
+                try:
+                    msg = link.recv_match(blocking=False)
+                except Exception:
+                    break
+                if msg is None:
+                    break
+                self._answer(link, msg, sim_t)
+        if sim_t >= self._next_1hz:
+            self._each("heartbeat_send", M.MAV_TYPE_GROUND_ROVER, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, M.MAV_STATE_ACTIVE)
+            self._each("system_time_send", int(time.time() * 1e6), int(self.boot_time(sim_t) * 1000))
+            self._next_1hz = sim_t + 1.0
+        rate = self.run.scenario.imu.rate_hz
+        while (t_rest := -self.hold + self._rest_k / rate) <= min(sim_t, 0.0) - 0.5 / rate:
+            self._imu(t_rest, 0.0, 0.0, 0.0, self.run.truth_x[0])  # at rest before the start
+            self._rest_k += 1
+        imu = self.run.imu
+        while self._i < len(imu) and imu[self._i].t <= sim_t:
+            s = imu[self._i]
+            self._imu(s.t, s.wz, s.fx, s.fy, self.run.truth_x[self._i + 1])
+            self._i += 1
+        return self._i < len(imu)
+
+    def _imu(self, t, wz, fx, fy, xv) -> None:
+        """One IMU sample (and the true state then) on every stream whose interval has come."""
+        boot = self.boot_time(t)
+        for msg_id, interval in self.intervals.items():
+            if interval <= 0 or boot < self._next_send.get(msg_id, 0.0):
+                continue
+            self._next_send[msg_id] = boot + interval / 1e6 - 1e-6
+            if msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU:
+                self._each("highres_imu_send", int(boot * 1e6), fx, -fy, -G, 0.0, 0.0, -wz,
+                           0.2, 0.0, -0.4, 1013.0, 0.0, 10.0, 25.0, 0b1_1111_1111_1111)
+            elif msg_id in (M.MAVLINK_MSG_ID_SCALED_IMU, M.MAVLINK_MSG_ID_RAW_IMU):
+                mg = lambda a: int(round(max(-32767, min(32767, a / G * 1000))))  # noqa: E731
+                mrad = lambda w: int(round(max(-32767, min(32767, w * 1000))))  # noqa: E731
+                args = (mg(fx), mg(-fy), mg(-G), 0, 0, mrad(-wz), 0, 0, 0)
+                if msg_id == M.MAVLINK_MSG_ID_SCALED_IMU:
+                    self._each("scaled_imu_send", int(boot * 1000) % 2**32, *args)
+                else:
+                    self._each("raw_imu_send", int(boot * 1e6), *args)
+            elif msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
+                self._each("attitude_send", int(boot * 1000) % 2**32, 0.0, 0.0,
+                           math.remainder(-xv[0], 2 * math.pi), 0.0, 0.0, -wz)
+
+    def _answer(self, link, msg, sim_t: float) -> None:
+        mtype = msg.get_type()
+        if mtype == "COMMAND_LONG" and msg.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval = int(msg.param1), int(msg.param2)
+            ok = msg_id in (M.MAVLINK_MSG_ID_SCALED_IMU, M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_ATTITUDE) or (
+                msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU and self.highres)
+            if ok:
+                self.intervals[msg_id] = DEFAULT_INTERVALS_US.get(msg_id, 0) if interval == 0 else interval
+            result = M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_UNSUPPORTED
+            link.mav.command_ack_send(M.MAV_CMD_SET_MESSAGE_INTERVAL, result)
+        elif mtype == "TIMESYNC" and msg.tc1 == 0:
+            link.mav.timesync_send(int(self.boot_time(sim_t) * 1e9), msg.ts1)
+
+    def _each(self, method: str, *args) -> None:
+        for link in self.links:
+            try:
+                getattr(link.mav, method)(*args)
+            except OSError:
+                pass  # no client on the TCP port yet, or it went away: as SITL, keep going
+        self.sent[method] = self.sent.get(method, 0) + 1
+
+    def close(self) -> None:
+        for link in self.links:
+            try:
+                link.close()
+            except Exception:
+                pass
+
+
+async def run_with_camera(vehicle: MavlinkVehicle, camera_publisher, stop=None) -> None:
+    """A SITL-like session in one loop: the MAVLink vehicle and the zenoh camera publisher on one
+    simulated clock (the camera publisher's epoch must be the host time at the end of the hold)."""
+    import asyncio
+
+    start = time.monotonic() + vehicle.hold
+    while not (stop and stop.is_set()):
+        more = vehicle.step()
+        camera_publisher.step(time.monotonic() - start)
+        if not more and camera_publisher.finished:
+            break
+        await asyncio.sleep(0.002)
