@@ -24,6 +24,7 @@ from service.protocol import encode_imu  # noqa: E402
 from service.samples import ImuSample  # noqa: E402
 
 from .mavlink_time import ClockMapper  # noqa: E402
+from .pan_track import PanTrack  # noqa: E402
 
 M = mavutil.mavlink
 G = 9.80665
@@ -53,6 +54,7 @@ class MavlinkImuDriver:
         self.clock = clock
         self.counters: Counter[str] = Counter()
         self.time = ClockMapper()
+        self.pan = PanTrack()  # the gimbal's pan, when the autopilot reports one
         self.replay = url.endswith((".tlog", ".mavlink", ".bin")) or os.path.isfile(url)
         self.conn = mavutil.mavlink_connection(url, source_system=source_system,
                                                source_component=M.MAV_COMP_ID_ONBOARD_COMPUTER,
@@ -117,7 +119,8 @@ class MavlinkImuDriver:
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                msg = self.conn.recv_match(blocking=True, timeout=0.05)
+                # A log answers at once (None at its end; blocking would wait there forever).
+                msg = self.conn.recv_match(blocking=not self.replay, timeout=0.05)
             except Exception as e:  # a broken link must not end the driver
                 self.counters["link_error"] += 1
                 self.last_error = repr(e)
@@ -156,6 +159,9 @@ class MavlinkImuDriver:
             if msg.tc1 != 0 and sent is not None:
                 self.time.timesync(sent, arrival, msg.tc1 / 1e9)
             return
+        if mtype == "GIMBAL_DEVICE_ATTITUDE_STATUS":
+            self._gimbal(msg)
+            return
         if mtype in IMU_MESSAGES:
             if mtype != self.active:
                 if self.active == "HIGHRES_IMU" or mtype == "HIGHRES_IMU":
@@ -188,6 +194,23 @@ class MavlinkImuDriver:
         self.samples += 1
         self.last_sample = arrival
         self.inbox.put(("imu", encode_imu([ImuSample(t, -gz, ax, -ay)])))
+
+    def _gimbal(self, msg) -> None:
+        flags = msg.flags
+        if flags & M.GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME and not flags & M.GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME:
+            self.counters["gimbal_earth_frame_unsupported"] += 1
+            return
+        w, x, y, z = msg.q
+        if not all(math.isfinite(v) for v in (w, x, y, z)):
+            self.counters["gimbal_rejected_non_finite"] += 1
+            return
+        yaw_frd = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        t = self.time.to_host(self.time.unwrap_gimbal_ms(msg.time_boot_ms))
+        if t is None:
+            self.counters["gimbal_before_clock"] += 1
+            return
+        self.pan.add(t, -yaw_frd)  # FRD yaw (clockwise) to the camera pan (counter-clockwise)
+        self.counters["gimbal_reports"] += 1
 
     # --- what we send --------------------------------------------------------------------------
     def _periodic(self, now: float) -> None:

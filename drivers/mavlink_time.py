@@ -41,6 +41,10 @@ class ClockMapper:
             t += 2**32 / 1000.0
         return t
 
+    def unwrap_gimbal_ms(self, time_boot_ms: int) -> float:
+        """A second stream's uint32 milliseconds: unwrapped with the wraps the IMU stream saw."""
+        return (time_boot_ms + self._ms_wraps * 2**32) / 1000.0
+
     def timesync(self, sent_host: float, received_host: float, autopilot_s: float) -> None:
         rtt = received_host - sent_host
         if rtt < 0 or rtt > 1.0:
@@ -60,6 +64,14 @@ class ClockMapper:
                 self.reset("autopilot_time_jump")
         self._last_stamp = stamp
         self._arrival_offsets.append(arrival - stamp)
+        return stamp + self.offset()
+
+    def to_host(self, stamp: float) -> float | None:
+        """Map a stamp of another stream of the same autopilot without updating the estimate."""
+        if stamp > UNIX_THRESHOLD:
+            return stamp
+        if not (self._sync or self._arrival_offsets):
+            return None
         return stamp + self.offset()
 
     def offset(self) -> float:

@@ -63,6 +63,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "system_id": (1, "", "the autopilot's MAVLink system id; other systems are ignored and counted"),
         "fallback_after": (3.0, "s", "without HIGHRES_IMU this long, ask for SCALED_IMU, then RAW_IMU"),
         "odometry_rate_hz": (0.0, "Hz", "send the estimate back as ODOMETRY at this rate (0: off)"),
+        "gimbal_pan": (False, "", "frames without a pan get the gimbal's (GIMBAL_DEVICE_ATTITUDE_STATUS), interpolated"),
     },
     "filter": {
         "gyro_density": (0.002, "rad/s/sqrt(Hz)", "gyro white-noise density"),

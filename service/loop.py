@@ -71,6 +71,8 @@ class Service:
         self.inbox = Inbox()  # the one input stream, in arrival order
         self.imu = make_imu_driver(self.cfg, s, self.inbox)
         self.camera = ZenohCameraDriver(s, k, self.inbox)
+        use_gimbal = self.cfg.section("imu")["source"] == "mavlink" and self.cfg.section("mavlink")["gimbal_pan"]
+        self.pan_at = self.imu.pan.at if use_gimbal else None
         self.pubs = {name: s.declare_publisher(getattr(k, name)) for name in ("state", "map", "diagnostics", "status")}
         self.queryables = [
             s.declare_queryable(k.state, self._on_query, complete=True),
@@ -111,6 +113,8 @@ class Service:
         self.imu.pump()
         self.camera.pump()
         for kind, payload in self.inbox.drain():
+            if kind == "bearings" and self.pan_at is not None:
+                payload = protocol.fill_pan(payload, self.pan_at)  # before recording: replay is exact
             if self.recorder:
                 self.recorder.write(kind, payload)
             eng.ingest(kind, payload)

@@ -177,8 +177,29 @@ def decode_bearings(payload: bytes) -> BearingFrame:
         raise ProtocolError("bad_value", str(e)) from None
 
 
-def encode_bearings(frame: BearingFrame) -> bytes:
-    d = {"t": frame.t, "pan": frame.pan, "obs": [[i, z] for i, z in frame.obs]}
+def fill_pan(payload: bytes, pan_at) -> bytes:
+    """A frame that carries no ``pan`` gets ``pan_at(t)`` (the gimbal's, interpolated); any other
+    payload passes unchanged, to be validated by ``decode_bearings``."""
+    try:
+        d = unpack(payload)
+    except ProtocolError:
+        return payload
+    if not isinstance(d, dict) or "pan" in d:
+        return payload
+    t = d.get("t")
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+        return payload
+    pan = pan_at(float(t))
+    if pan is None:
+        return payload
+    d["pan"] = pan
+    return pack(d)
+
+
+def encode_bearings(frame: BearingFrame, with_pan: bool = True) -> bytes:
+    d = {"t": frame.t, "obs": [[i, z] for i, z in frame.obs]}
+    if with_pan:
+        d["pan"] = frame.pan
     if frame.sigma is not None:
         d["sigma"] = frame.sigma
     return pack(d)

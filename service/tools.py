@@ -42,10 +42,7 @@ def run_sim(keys: Keys, zenoh_cfg: dict, scenario: str, seed: int, speed: float,
         if speed != 1.0:
             raise SystemExit("bslam sim: --mavlink runs in real time (the autopilot clock is real time)")
         vehicle = MavlinkVehicle(run, listen=mavlink, udp_out=mavlink_out)
-        imu = False
-        # Camera stamps on the host clock, where the driver maps autopilot time; simulated time 0
-        # comes after the vehicle's hold at rest.
-        epoch = time.time() + vehicle.hold
+        imu = False  # the IMU goes over MAVLink; the camera's epoch follows the vehicle's start
     pub = SimPublisher(session, keys, run, speed, epoch, imu=imu, camera=camera)
 
     async def main():

@@ -23,9 +23,10 @@ TRUTH_RATE_HZ = 10.0
 
 class SimPublisher:
     def __init__(self, session, keys: Keys, run: SimRun, speed: float = 1.0, epoch: float = 0.0,
-                 imu: bool = True, camera: bool = True, truth: bool = True):
+                 imu: bool = True, camera: bool = True, truth: bool = True, pan: bool = True):
         self.session, self.keys, self.run = session, keys, run
         self.speed, self.epoch = float(speed), float(epoch)
+        self.with_pan = pan  # False: a camera publisher that leaves the pan to the gimbal
         self.imu_pub = session.declare_publisher(keys.imu) if imu else None
         self.cam_pub = session.declare_publisher(keys.bearings) if camera else None
         self.truth_pub = session.declare_publisher(keys.truth) if truth else None
@@ -53,7 +54,7 @@ class SimPublisher:
                 f = run.frames[self._i_cam]
                 self._i_cam += 1
                 if self.cam_pub is not None:
-                    self.cam_pub.put(protocol.encode_bearings(type(f)(f.t + e, f.pan, f.obs, f.sigma)))
+                    self.cam_pub.put(protocol.encode_bearings(type(f)(f.t + e, f.pan, f.obs, f.sigma), self.with_pan))
                     self.sent["frames"] += 1
                 continue
             batch = []

@@ -142,3 +142,14 @@ def test_hostile_bytes_on_the_wire_are_counted_and_do_not_crash():
     finally:
         tx.close()
         d.close()
+
+
+def test_pan_track_interpolates_the_short_way_and_knows_its_limits():
+    from drivers.pan_track import MAX_HOLD, PanTrack
+
+    track = PanTrack()
+    track.add(1.0, math.pi - 0.1)
+    track.add(2.0, -math.pi + 0.1)  # crossed the +-pi seam going counter-clockwise
+    assert math.remainder(track.at(1.5) - math.pi, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+    assert track.at(0.5) is None and track.at(2.0 + 2 * MAX_HOLD) is None
+    assert track.at(2.0 + MAX_HOLD / 2) == pytest.approx(-math.pi + 0.1)
