@@ -221,3 +221,20 @@ async def test_garbage_on_the_wire_is_counted_and_the_service_lives_on(endpoint)
         stop.set()
         await asyncio.wait_for(task, 10)
         client.close()
+
+
+@pytest.mark.asyncio
+async def test_imu_from_the_in_process_simulator(endpoint):
+    cfg = service_config(endpoint, imu={"source": "sim"}, sim={"scenario": "webmap", "speed": "10", "seed": "4"})
+    svc = Service(cfg)
+    stop = asyncio.Event()
+    task = asyncio.create_task(svc.run(stop))
+    await asyncio.wait_for(svc.started.wait(), 10)
+    await asyncio.sleep(2.0)
+    stop.set()
+    await asyncio.wait_for(task, 10)
+    eng = svc.engine
+    assert eng.fusion.accepted["imu"] > 500 and not eng.rejected
+    # Dead reckoning on the simulated IMU follows the simulated truth over these few seconds.
+    truth = svc.imu.run.truth_at(eng.filt.t)
+    assert np.hypot(*(eng.filt.vehicle[3:] - truth[3:])) < 1.0
