@@ -48,12 +48,14 @@ class DelayedParams:
     r_min: float = 0.5
     r_max: float = 80.0
     #: Constrained policy: initialize once sqrt(trace Sigma) of the best pair is below this
-    #: fraction of its range; 0.1 corresponds to a parallax of about 14 deg at 1 deg bearings.
-    rel_sigma_max: float = 0.1
+    #: fraction of its range (initialization.md's 5%; a parallax of about 28 deg at 1 deg
+    #: bearings). At 10% the Gaussian from the pair was measurably overconfident (pose ANEES
+    #: about 4.1 against 3 on densemap); at 5% it is consistent (see docs/estimator.md).
+    rel_sigma_max: float = 0.05
     #: Constrained policy, when a candidate must be decided (lost or too old): its best pair is
     #: still used if within this looser bound, otherwise the candidate is dropped. A Gaussian
     #: from a pair of small parallax is overconfident (heavy tails): better no landmark than that.
-    rel_sigma_max_forced: float = 0.15
+    rel_sigma_max_forced: float = 0.08
     #: rad. A sighting is stored (cloned) only when its ray turned this much from the last stored
     #: one: a sighting not stored is a bearing lost, so this is small; it skips only sightings
     #: that add almost nothing (a vehicle at rest, a landmark straight ahead).
