@@ -22,7 +22,7 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/bslam demo
 
-# The committed Monte Carlo results (docs/results.md): 50 runs per scenario, ~30-40 min on 2 cores.
+# The committed Monte Carlo results (docs/results.md): 50 runs per scenario, 20-35 min on 2 cores.
 results: $(STAMP)
 	$(BIN)/bslam eval --runs 50 --scenarios webmap,densemap --out docs
 
