@@ -183,6 +183,9 @@ class Service:
     def _shutdown(self) -> None:
         try:
             if self.session is not None and hasattr(self, "pubs"):
+                # Fuse what waits behind the latency horizon: the last state is the best one,
+                # and it is what a replay of the recording ends with.
+                self.engine.finish()
                 self.engine.take_results()
                 self._publish("state", self.engine.state_message())
                 self._publish("map", self.engine.map_message())

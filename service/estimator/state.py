@@ -89,9 +89,18 @@ class State:
         return self._first[key]
 
     def cov(self, key: Hashable) -> np.ndarray:
+        """A non-vehicle block's own covariance (a view). Prediction does not touch it, so
+        reading it applies nothing: reads never change the filter's arithmetic."""
         b = self.block(key)
-        self.flush()
         return self._P[b.offset : b.offset + b.size, b.offset : b.offset + b.size]
+
+    def sub_cov(self, idx) -> np.ndarray:
+        """The joint covariance of the states ``idx`` (a copy); applies pending prediction only
+        if a vehicle state is among them."""
+        idx = np.asarray(idx, dtype=np.intp)
+        if idx.size and idx.min() < N_VEHICLE:
+            self.flush()
+        return self._P[np.ix_(idx, idx)]
 
     # --- prediction --------------------------------------------------------------------------
     def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:

@@ -135,8 +135,9 @@ async def test_recorded_inputs_replay_bit_identically(endpoint, tmp_path):
         outs.append(out.read_bytes())
     assert result["inputs"] > 100
     assert outs[0] == outs[1] and len(outs[0]) > 1000
-    # The replay is the live run: same inputs in the same order, same map.
-    assert sorted(i for i, *_ in result["map"]["landmarks"]) == live_landmarks
+    # The replay is the live run: same inputs in the same order, same final map.
+    live = svc.engine.map_message()
+    assert result["map"]["landmarks"] == live["landmarks"]
 
 
 def test_service_process_stops_cleanly_on_sigterm(endpoint, tmp_path):

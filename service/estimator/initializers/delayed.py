@@ -259,7 +259,7 @@ class DelayedInitializer(Initializer):
         if ix is None:
             return None
         idx = np.array(ia + ib)
-        P6 = filt.state.P[np.ix_(idx, idx)]
+        P6 = filt.state.sub_cov(idx)
         G_x = np.column_stack([ix.L_th1, ix.L_p1, ix.L_th2, ix.L_p2])
         noise = a.sigma**2 * np.outer(ix.L_th1, ix.L_th1) + b.sigma**2 * np.outer(ix.L_th2, ix.L_th2)
         cov = G_x @ P6 @ G_x.T + noise
