@@ -50,6 +50,7 @@ class Engine:
         self.rejected: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.state_seq = 0
+        self.last_output = (None, None, None)
         self.map_seq = 0
         self.logger = RateLimitedLog(loop["log_interval"] if log_interval is None else log_interval)
         self._nis: list[float] = []
@@ -90,7 +91,7 @@ class Engine:
         return "tracking"
 
     def state_message(self) -> dict:
-        t, xv, P = self.fusion.output()
+        t, xv, P = self.last_output = self.fusion.output()  # kept: ODOMETRY sends the same
         self.state_seq += 1
         return protocol.state_message(t, self.state_seq, xv, P, self.status())
 

@@ -122,7 +122,7 @@ class Service:
             self._publish("status", protocol.status_message(r.t, r.statuses))
         self._publish("state", eng.state_message())
         if getattr(self.imu, "odometry_rate_hz", 0) > 0:
-            t, xv, P = eng.fusion.output()
+            t, xv, P = eng.last_output  # the estimate just published, not predicted again
             if t is not None:
                 self.imu.set_estimate(t, xv, P)
         if now >= self._next_map:

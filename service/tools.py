@@ -10,7 +10,7 @@ import time
 from . import protocol
 from .protocol import Keys
 from .recording import Recorder, read
-from .session import client_config, open_session
+from .session import open_session
 
 
 def _jsonable(obj):

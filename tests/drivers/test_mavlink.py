@@ -15,7 +15,6 @@ from drivers.base import Inbox  # noqa: E402
 from drivers.mavlink_imu import MavlinkImuDriver, odometry_fields  # noqa: E402
 from drivers.mavlink_time import ClockMapper  # noqa: E402
 from service import protocol  # noqa: E402
-from tests.service.conftest import free_port  # noqa: E402
 
 M = mavutil.mavlink
 G = 9.80665

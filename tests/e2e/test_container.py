@@ -6,7 +6,6 @@ start the engine fails this test loudly.
 """
 import asyncio
 import dataclasses
-import json
 import os
 import subprocess
 import time

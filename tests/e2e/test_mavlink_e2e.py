@@ -1,12 +1,8 @@
 """MAVLink end to end on loopback: simulated autopilot -> (MAVProxy) -> service, camera on zenoh."""
 import asyncio
 import dataclasses
-import os
 import shutil
 import subprocess
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest

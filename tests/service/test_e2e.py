@@ -1,7 +1,6 @@
 """End to end over real zenoh sessions on loopback: simulator -> service -> subscribers."""
 import asyncio
 import dataclasses
-import math
 import os
 import signal
 import subprocess
@@ -127,7 +126,6 @@ async def test_recorded_inputs_replay_bit_identically(endpoint, tmp_path):
         pub.close()
         sim_session.close()
         client.close()
-    live_landmarks = sorted(svc.engine.filt.landmarks)
     outs = []
     for k in range(2):
         out = tmp_path / f"replay{k}.out"

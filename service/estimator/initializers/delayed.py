@@ -297,7 +297,7 @@ class DelayedInitializer(Initializer):
             self._discard(filt, cand)
             return [_status(filt.t, lid, "map_full")]
         key = ("lm", lid)
-        blk = filt.state.augment(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
+        filt.state.augment(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
         point_from_pair = pair.ix.point.copy()
         # The bearings not used by the pair carry information too: fuse them against their clones.
         rows = [
@@ -307,7 +307,6 @@ class DelayedInitializer(Initializer):
         ]
         statuses = filt.fuse(rows)
         self._discard(filt, cand)
-        blk = filt.state.block(key)
         filt.add_landmark(
             lid,
             InitRecord(
