@@ -6,8 +6,8 @@ import platform
 import time
 from pathlib import Path
 
-from .montecarlo import Job, aggregate, default_initializers, run_jobs
-from .report import markdown_table, plot_scenario, write_json
+# The evaluation stack (scipy, matplotlib) is imported by main() only: every ``bslam`` command
+# builds this parser, and a service start or a health probe must not pay for it.
 
 HEADER = """# Results: {title}
 
@@ -22,7 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=int, default=50, help="Monte Carlo runs (seeds) per scenario")
     p.add_argument("--seed0", type=int, default=0, help="first seed; runs use seed0..seed0+runs-1")
     p.add_argument("--scenarios", default="webmap,densemap", help="comma-separated scenario names")
-    p.add_argument("--initializers", default=",".join(default_initializers()))
+    from service.estimator.initializers import NAMES
+
+    p.add_argument("--initializers", default=",".join(NAMES))
     p.add_argument(
         "--jacobians",
         default="fej,standard",
@@ -38,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace, command: str) -> int:
     from service.estimator.initializers import NAMES
+
+    from .montecarlo import Job, aggregate, run_jobs
+    from .report import markdown_table, plot_scenario, write_json
     from sim.scenario import load_scenario
 
     if args.runs < 1:

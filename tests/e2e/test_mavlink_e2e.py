@@ -3,6 +3,8 @@ import asyncio
 import dataclasses
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,7 +89,9 @@ async def test_pan_from_the_autopilots_gimbal(tmp_path):
 
 @pytest.mark.asyncio
 async def test_through_mavproxy_and_replayed_from_its_tlog(tmp_path):
-    mavproxy = shutil.which("mavproxy.py")
+    # The venv's own script first: the suite runs as .venv/bin/python with no venv on PATH.
+    beside = Path(sys.executable).parent / "mavproxy.py"
+    mavproxy = str(beside) if beside.exists() else shutil.which("mavproxy.py")
     assert mavproxy, "MAVProxy is a test dependency (pip install MAVProxy)"
     v_port, out_port = free_port(), udp_free_port()
     state_dir = tmp_path / "mavproxy"
