@@ -8,6 +8,12 @@ IMU is the simulator's (the same truth the camera publisher uses), in FRD: ``yac
 rest at the scenario's start pose until an estimator asks for an IMU stream, then ``hold``
 seconds more (so the estimator starts at rest, as its default initial state says), then drives:
 simulated time 0 is that moment, ``t0_host`` its Unix time. Boot time counts from construction.
+
+As ArduPilot, it casts SCALED_IMU / RAW_IMU values to int16 (truncation toward zero: ``to_mg``,
+``to_mrad``). Faults it can show, as real autopilots do: a stream's outage (``outage``), older
+firmware's 32-bit RAW_IMU ``time_usec`` (``raw_time_us32``), an autopilot without HIGHRES_IMU or
+SCALED_IMU (``highres``, ``scaled``), and SITL's ``--speedup`` (``speedup``: its whole clock runs
+that much faster than real time). Restarting the autopilot is closing it and making a new one.
 """
 from __future__ import annotations
 
@@ -20,6 +26,18 @@ from pymavlink import mavutil  # noqa: E402
 
 M = mavutil.mavlink
 G = 9.80665
+
+
+def to_mg(a: float) -> int:
+    """m/s^2 to ArduPilot's int16 milli-g: a C cast, truncating toward zero."""
+    return int(max(-32767.0, min(32767.0, a / G * 1000)))
+
+
+def to_mrad(w: float) -> int:
+    """rad/s to ArduPilot's int16 milli-rad/s: a C cast, truncating toward zero."""
+    return int(max(-32767.0, min(32767.0, w * 1000)))
+
+
 DEFAULT_INTERVALS_US = {  # what streams before anyone asks (ArduPilot sends RAW_IMU by default)
     M.MAVLINK_MSG_ID_RAW_IMU: 100_000,
     M.MAVLINK_MSG_ID_ATTITUDE: 100_000,
@@ -29,7 +47,11 @@ DEFAULT_INTERVALS_US = {  # what streams before anyone asks (ArduPilot sends RAW
 class MavlinkVehicle:
     def __init__(self, run, listen: str = "tcpin:127.0.0.1:5760", udp_out: str | None = None,
                  system_id: int = 1, boot_offset: float = 12.0, hold: float = 3.0,
-                 highres: bool = True, gimbal_hz: float = 10.0, clock=time.monotonic):
+                 highres: bool = True, gimbal_hz: float = 10.0, clock=time.monotonic,
+                 scaled: bool = True, raw_time_us32: bool = False, speedup: float = 1.0):
+        if speedup != 1.0:  # SITL --speedup: the autopilot's whole clock runs faster
+            base, c0 = clock, clock()
+            clock = lambda: c0 + (base() - c0) * speedup  # noqa: E731
         self.run, self.boot_offset = run, float(boot_offset)  # real time, as SITL
         self.hold = float(hold)
         self.gimbal_hz = float(gimbal_hz)  # GIMBAL_DEVICE_ATTITUDE_STATUS rate (0: no gimbal)
@@ -39,6 +61,10 @@ class MavlinkVehicle:
         self._rest_k = 0
         self.system_id = system_id
         self.highres = highres  # False: an autopilot without HIGHRES_IMU (refuses the request)
+        self.scaled = scaled  # False: nor SCALED_IMU
+        self.raw_time_us32 = raw_time_us32  # RAW_IMU time_usec from a 32-bit counter (older firmware)
+        self._out: set[int] = set()  # streams in an outage
+        self.commands: list[tuple[int, int]] = []  # SET_MESSAGE_INTERVAL asked: (message id, interval)
         self.clock = clock
         self.links = [mavutil.mavlink_connection(listen, source_system=system_id, source_component=1)]
         if udp_out:
@@ -51,6 +77,15 @@ class MavlinkVehicle:
         self._i = 0
         self._next_1hz = 0.0
         self.sent: dict[str, int] = {}
+
+    def outage(self, msg_id: int, on: bool = True) -> None:
+        """A stream's outage (a sensor fault, a ground station resetting rates): it stops and
+        requests for it are refused; after it the stream comes back only when asked for again."""
+        if on:
+            self._out.add(msg_id)
+            self.intervals[msg_id] = -1
+        else:
+            self._out.discard(msg_id)
 
     def boot_time(self, sim_t: float) -> float:
         """Boot time (s) at a simulated time, once the drive is scheduled."""
@@ -107,7 +142,7 @@ class MavlinkVehicle:
 
     def _imu_at_boot(self, boot, wz, fx, fy, xv) -> None:
         """One IMU sample (and the true state then) on every stream whose interval has come."""
-        for msg_id, interval in self.intervals.items():
+        for msg_id, interval in list(self.intervals.items()):
             if interval <= 0 or boot < self._next_send.get(msg_id, 0.0):
                 continue
             self._next_send[msg_id] = boot + interval / 1e6 - 1e-6
@@ -115,13 +150,12 @@ class MavlinkVehicle:
                 self._each("highres_imu_send", int(boot * 1e6), fx, -fy, -G, 0.0, 0.0, -wz,
                            0.2, 0.0, -0.4, 1013.0, 0.0, 10.0, 25.0, 0b1_1111_1111_1111)
             elif msg_id in (M.MAVLINK_MSG_ID_SCALED_IMU, M.MAVLINK_MSG_ID_RAW_IMU):
-                mg = lambda a: int(round(max(-32767, min(32767, a / G * 1000))))  # noqa: E731
-                mrad = lambda w: int(round(max(-32767, min(32767, w * 1000))))  # noqa: E731
-                args = (mg(fx), mg(-fy), mg(-G), 0, 0, mrad(-wz), 0, 0, 0)
+                args = (to_mg(fx), to_mg(-fy), to_mg(-G), 0, 0, to_mrad(-wz), 0, 0, 0)
                 if msg_id == M.MAVLINK_MSG_ID_SCALED_IMU:
                     self._each("scaled_imu_send", int(boot * 1000) % 2**32, *args)
                 else:
-                    self._each("raw_imu_send", int(boot * 1e6), *args)
+                    t_us = int(boot * 1e6)
+                    self._each("raw_imu_send", t_us % 2**32 if self.raw_time_us32 else t_us, *args)
             elif msg_id == M.MAVLINK_MSG_ID_ATTITUDE:
                 self._each("attitude_send", int(boot * 1000) % 2**32, 0.0, 0.0,
                            math.remainder(-xv[0], 2 * math.pi), 0.0, 0.0, -wz)
@@ -139,11 +173,14 @@ class MavlinkVehicle:
         mtype = msg.get_type()
         if mtype == "COMMAND_LONG" and msg.command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval = int(msg.param1), int(msg.param2)
-            ok = msg_id in (M.MAVLINK_MSG_ID_SCALED_IMU, M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_ATTITUDE) or (
-                msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU and self.highres)
+            self.commands.append((msg_id, interval))
+            ok = msg_id in (M.MAVLINK_MSG_ID_RAW_IMU, M.MAVLINK_MSG_ID_ATTITUDE) or (
+                msg_id == M.MAVLINK_MSG_ID_HIGHRES_IMU and self.highres) or (
+                msg_id == M.MAVLINK_MSG_ID_SCALED_IMU and self.scaled)
+            ok = ok and (msg_id not in self._out or interval < 0)
             if ok:
                 self.intervals[msg_id] = DEFAULT_INTERVALS_US.get(msg_id, 0) if interval == 0 else interval
-                if msg_id != M.MAVLINK_MSG_ID_ATTITUDE:
+                if msg_id != M.MAVLINK_MSG_ID_ATTITUDE and interval >= 0:
                     self._trigger()  # an estimator is listening: start the drive after the hold
             result = M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_UNSUPPORTED
             link.mav.command_ack_send(M.MAV_CMD_SET_MESSAGE_INTERVAL, result)

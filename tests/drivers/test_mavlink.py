@@ -65,7 +65,8 @@ def test_scaled_imu_units_are_converted(driver):
     msg = enc.scaled_imu_encode(2500, 102, -204, -1000, 0, 0, -300, 0, 0, 0).pack(enc)
     driver.handle(decoded(msg), 50.0)
     (s,) = samples(driver)
-    assert s.fx == pytest.approx(0.102 * G) and s.fy == pytest.approx(0.204 * G) and s.wz == pytest.approx(0.3)
+    # Each int16 is ArduPilot's truncation toward zero: decoded to the middle of its unit.
+    assert s.fx == pytest.approx(0.1025 * G) and s.fy == pytest.approx(0.2045 * G) and s.wz == pytest.approx(0.3005)
 
 
 def test_bad_values_and_other_vehicles_never_reach_the_filter(driver):
