@@ -8,11 +8,16 @@ saving it in order (see service/recording.py).
 """
 from __future__ import annotations
 
+import threading
 from collections import Counter, deque
 from typing import Protocol
 
-#: Raw records a driver holds between ticks before it drops the oldest (and counts it).
+#: Raw records held between ticks, at most.
 MAX_PENDING = 20_000
+#: Bytes held between ticks, at most (1 MiB payloads at full rate cannot grow memory past it).
+MAX_BYTES = 8 * 1024 * 1024
+#: One record's payload, at most: larger is dropped on arrival (the protocol's own limit).
+MAX_RECORD_BYTES = 256 * 1024
 
 
 class Driver(Protocol):
@@ -28,24 +33,61 @@ class Driver(Protocol):
 
 
 class Inbox:
-    """A thread-safe hand-over from a transport callback to the loop: append and drain."""
+    """A thread-safe hand-over from a transport callback to the loop, bounded in records and in
+    bytes. Drop policy: when full, the *new* record is dropped and counted (``dropped_overflow``
+    and ``dropped_<kind>``), so what is held stays in arrival order and the estimator sees a gap
+    (bridged, and flagged), never a reordering. A record larger than ``max_record_bytes`` is
+    dropped on arrival (``dropped_too_large``) without being held."""
 
-    def __init__(self, maxlen: int = MAX_PENDING):
+    def __init__(self, maxlen: int = MAX_PENDING, max_bytes: int = MAX_BYTES,
+                 max_record_bytes: int = MAX_RECORD_BYTES):
         self._q: deque = deque()
-        self.maxlen = maxlen
+        self.maxlen = int(maxlen)
+        self.max_bytes = int(max_bytes)
+        self.max_record_bytes = int(max_record_bytes)
+        self.bytes = 0
+        self.peak_bytes = 0
         self.counters: Counter[str] = Counter()
+        self._lock = threading.Lock()
 
-    def put(self, item) -> None:
-        # deque.append and popleft are atomic in CPython: no lock needed between two threads.
-        if len(self._q) >= self.maxlen:
-            self.counters["dropped_overflow"] += 1
-            return
-        self._q.append(item)
-        self.counters["received"] += 1
+    def put(self, item) -> bool:
+        kind, payload = item
+        size = len(payload) if isinstance(payload, (bytes, bytearray, memoryview)) else 0
+        with self._lock:
+            if size > self.max_record_bytes:
+                self.counters["dropped_too_large"] += 1
+                self.counters[f"dropped_too_large_{kind}"] += 1
+                return False
+            if len(self._q) >= self.maxlen or self.bytes + size > self.max_bytes:
+                self.counters["dropped_overflow"] += 1
+                self.counters[f"dropped_{kind}"] += 1
+                return False
+            self._q.append((item, size))
+            self.bytes += size
+            self.peak_bytes = max(self.peak_bytes, self.bytes)
+            self.counters["received"] += 1
+        return True
 
-    def drain(self) -> list:
+    def pop(self):
+        """The oldest record, or None."""
+        with self._lock:
+            if not self._q:
+                return None
+            item, size = self._q.popleft()
+            self.bytes -= size
+        return item
+
+    def drain(self, max_records: int | None = None) -> list:
         out = []
-        q = self._q
-        while q:
-            out.append(q.popleft())
+        while max_records is None or len(out) < max_records:
+            item = self.pop()
+            if item is None:
+                break
+            out.append(item)
         return out
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+    def stats(self) -> dict:
+        return {**self.counters, "held": len(self._q), "bytes": self.bytes, "peak_bytes": self.peak_bytes}

@@ -47,6 +47,30 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "latency": (0.15, "s", "a bearing frame up to this much older than the newest IMU sample is still fused at its own time"),
         "max_future": (2.0, "s", "inputs further ahead of the newest IMU sample are rejected"),
         "log_interval": (5.0, "s", "rejections are logged at most once per reason per interval"),
+        "tick_budget": (0.5, "", "share of a tick period spent on inputs; the rest waits for the next tick"),
+        "inbox_max_bytes": (8 * 1024 * 1024, "B", "input bytes held between ticks; beyond, new records are dropped and counted"),
+        "inbox_max_records": (20000, "", "input records held between ticks; beyond, new records are dropped and counted"),
+    },
+    "limits": {
+        "gyro_max": (35.0, "rad/s", "gyro full scale: a larger |wz| is rejected (out_of_range)"),
+        "accel_max": (160.0, "m/s^2", "accelerometer full scale: a larger |fx| or |fy| is rejected"),
+        "pan_max": (2.0 * math.pi, "rad", "largest |pan| accepted"),
+        "sigma_min": (1.7e-5, "rad", "smallest bearing sigma accepted in a frame"),
+        "sigma_max": (0.52, "rad", "largest bearing sigma accepted in a frame"),
+        "time_max": (1e10, "s", "largest |t| accepted"),
+    },
+    "health": {
+        "imu_timeout": (0.5, "s", "no IMU accepted this long (wall clock): status stale"),
+        "camera_timeout": (2.0, "s", "no frame accepted this long, once frames came: flag camera_stale"),
+        "hold": (5.0, "s", "an event flag stays raised this long (data time)"),
+        "rejoin_after": (10, "", "consecutive IMU samples on a new clock before the filter re-anchors to it"),
+        "min_frame_interval": (0.01, "s", "a frame this close to an accepted one is a duplicate (rejected)"),
+        "gap_yaw_rate": (0.1, "rad/s", "unknown yaw rate assumed during an IMU outage (1 sigma)"),
+        "gap_accel": (0.5, "m/s^2", "unknown acceleration assumed during an IMU outage (1 sigma)"),
+        "gap_max_speed": (10.0, "m/s", "cap on the velocity sigma grown by an outage"),
+        "unknown_gap": (10.0, "s", "outage assumed when a clock jump hides its length"),
+        "snapshot_interval": (5.0, "s", "a known-good copy of the filter is kept this often (data time) for repairs"),
+        "divergence_recovery_gap": (2.0, "s", "a divergence grows the vehicle covariance as an outage this long would"),
     },
     "imu": {
         "source": ("zenoh", "", "zenoh (samples on <prefix>/<vehicle>/imu), sim (in-process simulator) or mavlink"),
@@ -190,6 +214,21 @@ class ServiceConfig:
                 raise ConfigError(f"loop.{k}: must be in [0.1, 1000] Hz, got {lp[k]}")
         if lp["latency"] < 0 or lp["latency"] > 5:
             raise ConfigError(f"loop.latency: must be in [0, 5] s, got {lp['latency']}")
+        if not 0.05 <= lp["tick_budget"] <= 0.95:
+            raise ConfigError(f"loop.tick_budget: must be in [0.05, 0.95], got {lp['tick_budget']}")
+        for k in ("inbox_max_bytes", "inbox_max_records"):
+            if lp[k] < 1:
+                raise ConfigError(f"loop.{k}: must be >= 1, got {lp[k]}")
+        from .samples import Limits
+
+        try:
+            Limits(**cfg["limits"])
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        h = cfg["health"]
+        for k, v in h.items():
+            if not v > 0:
+                raise ConfigError(f"health.{k}: must be > 0, got {v}")
         if cfg["imu"]["source"] not in ("zenoh", "sim", "mavlink"):
             raise ConfigError(f"imu.source: must be zenoh, sim or mavlink, got {cfg['imu']['source']!r}")
         if cfg["sim"]["speed"] <= 0:

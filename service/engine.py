@@ -14,8 +14,11 @@ import numpy as np
 
 from . import protocol
 from .config import ServiceConfig
+from .estimator import vehicle
 from .estimator.filter import EkfSlam
-from .fusion import FusionBuffer
+from .fusion import FusionBuffer, GapModel
+from .health import Flag, Health, InnovationMonitor, names, status
+from .samples import ImuSample, Limits
 
 log = logging.getLogger("bslam")
 
@@ -45,20 +48,34 @@ class Engine:
     def __init__(self, cfg: ServiceConfig, log_interval: float | None = None):
         self.cfg = cfg
         loop = cfg.section("loop")
+        h = cfg.section("health")
         self.filt = EkfSlam(cfg.filter, cfg.make_initializer())
-        self.fusion = FusionBuffer(self.filt, loop["latency"], loop["max_future"])
+        self.limits = Limits(**cfg.section("limits"))
+        self.health = Health(h["hold"], h["imu_timeout"], h["camera_timeout"])
+        self.gap_model = GapModel(h["gap_yaw_rate"], h["gap_accel"], h["gap_max_speed"], h["unknown_gap"])
+        self.fusion = FusionBuffer(self.filt, loop["latency"], loop["max_future"], self.gap_model,
+                                   h["rejoin_after"], h["min_frame_interval"], self.health)
+        self.monitor = InnovationMonitor()
+        self.snapshot_interval = h["snapshot_interval"]
+        self.recovery_gap = h["divergence_recovery_gap"]
+        self._good = (None, self.filt.snapshot())  # (data time, known-good filter) for repairs
+        self._reloc_sigma: float | None = None  # position sigma to get back under, after a reset
         self.rejected: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
+        self.recoveries: Counter[str] = Counter()
         self.state_seq = 0
         self.last_output = (None, None, None)
         self.map_seq = 0
         self.logger = RateLimitedLog(loop["log_interval"] if log_interval is None else log_interval)
+        self._results: list = []
         self._nis: list[float] = []
         self._nis_count = 0
         self._nis_over = 0
 
     # --- input -------------------------------------------------------------------------------
-    def ingest(self, kind: str, payload: bytes) -> None:
+    def ingest(self, kind: str, payload: bytes, wall: float | None = None) -> None:
+        """One raw record. ``wall``: its arrival on the service's monotonic clock (for the
+        staleness flags only; a replay passes None and computes the same numbers)."""
         self.received[kind] += 1
         try:
             decode = DECODERS[kind]
@@ -71,29 +88,103 @@ class Engine:
             self._reject(f"{kind}:{e.reason}", str(e))
             return
         for s in samples:
-            reason = self.fusion.add(s)
+            bad = self.limits.check(s)
+            if bad:
+                self._reject(f"{kind}:out_of_range", f"{bad}={getattr(s, bad)} is outside its physical range")
+                continue
+            faults = self.fusion.rejected["filter_StateError"]
+            try:
+                reason = self.fusion.add(s)
+            except Exception as e:  # a bug must not end the process: count it, flag it, go on
+                self._reject(f"{kind}:internal_error", f"{type(e).__name__}: {e}")
+                self.health.event(Flag.TICK_FAULT, self.filt.t)
+                continue
             if reason:
                 self._reject(f"{kind}:{reason}", f"t={s.t}")
+            elif isinstance(s, ImuSample):
+                self.health.imu_arrived(wall)
+            else:
+                self.health.frame_arrived(wall)
+            self._supervise(repair=self.fusion.rejected["filter_StateError"] != faults)
 
     def _reject(self, reason: str, message: str) -> None:
         self.rejected[reason] += 1
+        self.health.event(Flag.INPUT_REJECTED, self.filt.t)
         self.logger.warn(reason, message)
 
     def finish(self) -> None:
         self.fusion.flush()
+        self._supervise(repair=False)
+
+    # --- supervision: divergence, repair, known-good copies ---------------------------------
+    def _supervise(self, repair: bool) -> None:
+        results = list(self.fusion.results)
+        self.fusion.results.clear()
+        for r in results:
+            gated = [not st.fused for st in r.statuses if st.kind == "landmark"]
+            failing, due = self.monitor.add_frame(gated)
+            self.health.set(Flag.INNOVATION_FAILURES, failing)
+            if due:
+                self._recover("divergence", self.gap_model.sigmas(self.recovery_gap))
+        self._results += results
+        del self._results[:-256]
+        filt = self.filt
+        if repair and not filt.state.is_healthy():
+            self._repair()
+        if self._reloc_sigma is not None and self._position_sigma() <= self._reloc_sigma:
+            self._reloc_sigma = None
+        self.health.set(Flag.RELOCALIZING, self._reloc_sigma is not None)
+        t_good = self._good[0]
+        if filt.t is not None and (t_good is None or filt.t - t_good >= self.snapshot_interval or filt.t < t_good):
+            if filt.state.is_healthy():
+                self._good = (filt.t, filt.snapshot())
+
+    def _position_sigma(self) -> float:
+        P = self.filt.state.P_vehicle
+        return math.sqrt(max(P[3, 3], P[4, 4], 0.0))
+
+    def _recover(self, why: str, sigmas) -> None:
+        before = self._position_sigma()
+        self.filt.state.inflate_vehicle(sigmas)
+        self.recoveries[why] += 1
+        self.health.event(Flag.FILTER_RESET, self.filt.t)
+        self._reloc_sigma = max(1.5 * before, 0.5) if math.isfinite(before) else 1.0
+        log.warning("recovery (%s): vehicle covariance grown, map kept; relocalizing", why)
+
+    def _repair(self) -> None:
+        """The state itself is broken (not a frame: those roll back): go back to the last
+        known-good copy, keep the current vehicle mean if it is finite, and grow the vehicle
+        covariance by the time since that copy."""
+        filt = self.filt
+        t_now, xv_now = filt.t, filt.state.x[: vehicle.N_VEHICLE].copy()
+        t_good, snap = self._good
+        filt.restore(snap)
+        if t_now is not None:
+            gap = 0.0 if t_good is None else max(0.0, t_now - t_good)
+            filt.reanchor(t_now, self.gap_model.sigmas(gap + 1.0))
+            if np.all(np.isfinite(xv_now)):
+                filt.state.x[: vehicle.N_VEHICLE] = xv_now
+        self.recoveries["repair"] += 1
+        self.health.event(Flag.NUMERICAL_FAULT, filt.t)
+        self.health.event(Flag.FILTER_RESET, filt.t)
+        self._reloc_sigma = 1.5 * self._position_sigma()
+        log.error("numerical fault: the filter state was repaired from its copy at t=%s", t_good)
 
     # --- output ------------------------------------------------------------------------------
-    def status(self) -> str:
-        if self.fusion.latest_imu_t is None:
-            return "waiting_for_imu"
-        if not self.filt.landmarks:
-            return "dead_reckoning"
-        return "tracking"
+    def health_word(self, wall: float | None = None) -> int:
+        return self.health.word(self.filt.t, wall)
 
-    def state_message(self) -> dict:
+    def status(self, wall: float | None = None, word: int | None = None) -> str:
+        word = self.health_word(wall) if word is None else word
+        return status(word, self.fusion.latest_imu_t is not None, self.filt.state.is_healthy(),
+                      bool(self.filt.landmarks))
+
+    def state_message(self, wall: float | None = None) -> dict:
         t, xv, P = self.last_output = self.fusion.output()  # kept: ODOMETRY sends the same
         self.state_seq += 1
-        return protocol.state_message(t, self.state_seq, xv, P, self.status())
+        word = self.health_word(wall)
+        return protocol.state_message(t, self.state_seq, xv, P, self.status(wall, word), word,
+                                      self.health.age(wall))
 
     def map_message(self) -> dict:
         self.map_seq += 1
@@ -101,8 +192,8 @@ class Engine:
 
     def take_results(self) -> list:
         """Fused frames since the last call (for the per-measurement status records)."""
-        out = list(self.fusion.results)
-        self.fusion.results.clear()
+        out = self._results
+        self._results = []
         for r in out:
             for s in r.statuses:
                 if s.kind == "landmark" and math.isfinite(s.nis):
@@ -112,12 +203,16 @@ class Engine:
         del self._nis[:-1000]
         return out
 
-    def diagnostics(self, loop_stats: dict, inputs: dict) -> dict:
+    def diagnostics(self, loop_stats: dict, inputs: dict, wall: float | None = None) -> dict:
         nis = np.array(self._nis) if self._nis else np.zeros(0)
+        word = self.health_word(wall)
         return {
             "v": protocol.VERSION,
             "t": self.filt.t,
-            "status": self.status(),
+            "status": self.status(wall, word),
+            "health": {"word": word, "flags": names(word), "events": dict(self.health.counts),
+                       "recoveries": dict(self.recoveries), "age_s": self.health.age(wall),
+                       "last_error": self.fusion.last_error},
             "loop": loop_stats,
             "inputs": inputs,
             "received": dict(self.received),
@@ -132,7 +227,7 @@ class Engine:
                 "p95_recent": float(np.percentile(nis, 95)) if nis.size else None,
             },
             "landmarks": len(self.filt.landmarks),
-            "candidates": len(self.filt.pending()),
+            "candidates": self.filt.initializer.candidate_count(),
             "state_dim": self.filt.state.n,
             "filter": dict(self.filt.counters),
             "initializer": dict(self.filt.initializer.counters),

@@ -17,7 +17,8 @@ from drivers.base import Inbox
 
 from . import protocol
 from .config import ServiceConfig
-from .engine import Engine
+from .engine import Engine, RateLimitedLog
+from .health import Flag
 from .recording import Recorder
 from .session import open_session
 
@@ -59,6 +60,11 @@ class Service:
         self._latest: dict[str, bytes] = {}
         self.started = asyncio.Event()
         self.stop_event: asyncio.Event | None = None
+        self.tick_faults = 0
+        self.backlog = 0
+        self._dropped_seen = 0
+        self._budget_s = cfg.section("loop")["tick_budget"] / cfg.section("loop")["rate_hz"]
+        self._tick_log = RateLimitedLog(cfg.section("loop")["log_interval"])
 
     # --- zenoh side --------------------------------------------------------------------------
     def _open(self) -> None:
@@ -68,7 +74,9 @@ class Service:
             self.session = open_session(self.cfg.section("zenoh"))
         k = self.cfg.keys
         s = self.session
-        self.inbox = Inbox()  # the one input stream, in arrival order
+        lp = self.cfg.section("loop")
+        # The one input stream, in arrival order, bounded in records and bytes.
+        self.inbox = Inbox(lp["inbox_max_records"], lp["inbox_max_bytes"], protocol.MAX_PAYLOAD_BYTES)
         self.imu = make_imu_driver(self.cfg, s, self.inbox)
         self.camera = ZenohCameraDriver(s, k, self.inbox)
         use_gimbal = self.cfg.section("imu")["source"] == "mavlink" and self.cfg.section("mavlink")["gimbal_pan"]
@@ -112,15 +120,26 @@ class Service:
         eng = self.engine
         self.imu.pump()
         self.camera.pump()
-        for kind, payload in self.inbox.drain():
+        # Inputs for at most the tick budget: the rest waits in the inbox (which is bounded and
+        # drops the excess), so a flood can slow fusion but never stop publication.
+        deadline = time.perf_counter() + self._budget_s
+        while time.perf_counter() < deadline:
+            item = self.inbox.pop()
+            if item is None:
+                break
+            kind, payload = item
             if kind == "bearings" and self.pan_at is not None:
                 payload = protocol.fill_pan(payload, self.pan_at)  # before recording: replay is exact
             if self.recorder:
                 self.recorder.write(kind, payload)
-            eng.ingest(kind, payload)
+            eng.ingest(kind, payload, now)
+        self.backlog = len(self.inbox)
+        if self.inbox.counters["dropped_overflow"] > self._dropped_seen:
+            self._dropped_seen = self.inbox.counters["dropped_overflow"]
+            eng.health.event(Flag.OVERLOAD, eng.filt.t)
         for r in eng.take_results():
             self._publish("status", protocol.status_message(r.t, r.statuses))
-        self._publish("state", eng.state_message())
+        self._publish("state", eng.state_message(now))
         if getattr(self.imu, "odometry_rate_hz", 0) > 0:
             t, xv, P = eng.last_output  # the estimate just published, not predicted again
             if t is not None:
@@ -129,7 +148,7 @@ class Service:
             self._publish("map", eng.map_message())
             self._next_map = now + 1.0 / self.cfg.section("loop")["map_rate_hz"]
         if now >= self._next_diag:
-            self._publish("diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats()))
+            self._publish("diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats(), now))
             self._next_diag = now + 1.0 / self.cfg.section("loop")["diagnostics_rate_hz"]
         self._answer_queries()
 
@@ -141,10 +160,12 @@ class Service:
             "ticks": self.ticks,
             "deadline_misses": self.deadline_misses,
             "max_tick_ms": round(1000 * self.max_tick_s, 3),
+            "tick_faults": self.tick_faults,
+            "backlog": self.backlog,
         }
 
     def input_stats(self) -> dict:
-        return {self.imu.name: self.imu.stats(), self.camera.name: self.camera.stats(), "inbox": dict(self.inbox.counters)}
+        return {self.imu.name: self.imu.stats(), self.camera.name: self.camera.stats(), "inbox": self.inbox.stats()}
 
     async def run(self, stop: asyncio.Event | None = None) -> None:
         loop = asyncio.get_running_loop()
@@ -172,7 +193,12 @@ class Service:
                     self.deadline_misses += 1
                     next_tick = now
                 t0 = time.perf_counter()
-                self.tick(time.monotonic())
+                try:
+                    self.tick(time.monotonic())
+                except Exception as e:  # one bad record or bug must never end the process
+                    self.tick_faults += 1
+                    self.engine.health.event(Flag.TICK_FAULT, self.engine.filt.t)
+                    self._tick_log.warn("tick_fault", f"{type(e).__name__}: {e}")
                 dt = time.perf_counter() - t0
                 self.max_tick_s = max(self.max_tick_s, dt)
                 self.ticks += 1
@@ -187,9 +213,10 @@ class Service:
                 # and it is what a replay of the recording ends with.
                 self.engine.finish()
                 self.engine.take_results()
-                self._publish("state", self.engine.state_message())
+                now = time.monotonic()
+                self._publish("state", self.engine.state_message(now))
                 self._publish("map", self.engine.map_message())
-                self._publish("diagnostics", self.engine.diagnostics(self.loop_stats(), self.input_stats()))
+                self._publish("diagnostics", self.engine.diagnostics(self.loop_stats(), self.input_stats(), now))
         finally:
             if self.recorder:
                 self.recorder.close()

@@ -208,8 +208,12 @@ def encode_bearings(frame: BearingFrame, with_pan: bool = True) -> bytes:
 # --- outputs -----------------------------------------------------------------------------------
 
 
-def state_message(t, seq: int, xv, P, status: str) -> dict:
-    """Vehicle state; ``cov`` is the 5x5 covariance row-major in the order [psi, vx, vy, x, y]."""
+def state_message(t, seq: int, xv, P, status: str, health: int = 0, age: float | None = None) -> dict:
+    """Vehicle state; ``cov`` is the 5x5 covariance row-major in the order [psi, vx, vy, x, y];
+    ``health`` the fault-flag word (service/health.py, docs/reliability.md), ``flags`` its
+    names, ``age`` the seconds since the last IMU sample was accepted (null in a replay)."""
+    from .health import names
+
     return {
         "v": VERSION,
         "t": t,
@@ -221,6 +225,9 @@ def state_message(t, seq: int, xv, P, status: str) -> dict:
         "y": float(xv[4]),
         "cov": [float(c) for c in P.reshape(-1)],
         "status": status,
+        "health": int(health),
+        "flags": names(health),
+        "age": None if age is None else round(float(age), 4),
     }
 
 

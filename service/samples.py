@@ -90,3 +90,44 @@ class BearingFrame:
                 raise SampleError(f"obs[{i}].bearing: {zf} rad is outside [-pi, pi]")
             obs.append((int(lid), zf))
         object.__setattr__(self, "obs", tuple(obs))
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Physical ranges of the inputs: a value outside them is a fault or an attack, never a
+    measurement, and is rejected before it can reach ``math`` or numpy (where 1e308 overflows).
+    Defaults: a 2000 deg/s gyro, a 16 g accelerometer, any pan within one turn either way, a
+    bearing sigma from 0.001 deg to 30 deg, clocks within about 300 years of zero."""
+
+    gyro_max: float = 35.0  # rad/s
+    accel_max: float = 160.0  # m/s^2
+    pan_max: float = 2.0 * math.pi  # rad, |pan|
+    sigma_min: float = 1.7e-5  # rad
+    sigma_max: float = 0.52  # rad
+    time_max: float = 1e10  # s, |t|
+
+    def __post_init__(self) -> None:
+        for name in ("gyro_max", "accel_max", "pan_max", "sigma_min", "sigma_max", "time_max"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"limits.{name}: must be finite and > 0, got {v!r}")
+        if self.sigma_min >= self.sigma_max:
+            raise ValueError("limits.sigma_min: must be below sigma_max")
+
+    def check(self, s: "ImuSample | BearingFrame") -> str | None:
+        """The name of the first value out of range, or None."""
+        if abs(s.t) > self.time_max:
+            return "t"
+        if isinstance(s, ImuSample):
+            if abs(s.wz) > self.gyro_max:
+                return "wz"
+            if abs(s.fx) > self.accel_max:
+                return "fx"
+            if abs(s.fy) > self.accel_max:
+                return "fy"
+            return None
+        if abs(s.pan) > self.pan_max:
+            return "pan"
+        if s.sigma is not None and not (self.sigma_min <= s.sigma <= self.sigma_max):
+            return "sigma"
+        return None

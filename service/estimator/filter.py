@@ -1,10 +1,13 @@
 """Bearing-only EKF-SLAM: the state, a propagator, the updater and an initializer wired together.
 
 No I/O, no clocks: the filter is driven with samples in time order (see ``sequencer``). Every
-public entry validates its input fully before it changes anything.
+public entry validates its input before it changes anything, and is a transaction: a prediction
+or frame that fails, raises, or leaves the state unhealthy is rolled back, so the state is never
+half-updated (``StateError`` says why).
 """
 from __future__ import annotations
 
+import copy
 import math
 from collections import Counter
 from dataclasses import dataclass, field
@@ -16,7 +19,7 @@ from . import bearing
 from .angles import wrap
 from .initializers.base import InitRecord, Initializer, Pending
 from .propagator import Propagator
-from .state import State
+from .state import State, StateError
 from .updater import MeasurementStatus, Row, fuse
 from .vehicle import N_VEHICLE, POSE
 
@@ -26,6 +29,10 @@ TIME_TOLERANCE = 1e-9
 
 class TimeError(ValueError):
     """A sample is older than the filter's time or its interval is unusable."""
+
+
+#: What a numerical fault inside an update can raise; each is turned into a rollback.
+NUMERICAL_ERRORS = (ArithmeticError, ValueError, np.linalg.LinAlgError, StateError)
 
 
 @dataclass
@@ -108,19 +115,82 @@ class EkfSlam:
             raise TimeError(f"time went backwards: sample at {t_end}, filter at {self.t}")
         if dt <= TIME_TOLERANCE:
             return
-        if dt > self.config.max_dt:
+        if dt > self.config.max_dt * (1.0 + 1e-9):  # bridged steps may round a hair above
             raise TimeError(f"IMU interval {dt:.3f} s exceeds max_dt {self.config.max_dt} s")
-        self.propagator.propagate(self.state, (imu.wz, imu.fx, imu.fy), dt, self._prior_xv)
+        st = self.state
+        xv0, Pvv0, phi0 = st.x[:N_VEHICLE].copy(), st.P_vehicle.copy(), st._phi
+        try:
+            self.propagator.propagate(st, (imu.wz, imu.fx, imu.fy), dt, self._prior_xv)
+            ok = np.all(np.isfinite(st.x[:N_VEHICLE])) and np.all(np.isfinite(st.P_vehicle))
+        except NUMERICAL_ERRORS:
+            ok = False
+        if not ok:
+            st.x[:N_VEHICLE] = xv0
+            st.P_vehicle[...] = Pvv0
+            st._phi = phi0
+            self.counters["predict_rolled_back"] += 1
+            raise StateError(f"prediction over {dt:.3f} s with inputs {imu} is not finite: rolled back")
         self._prior_xv = None
         self.t = t_end
 
     # --- update --------------------------------------------------------------------------------
     def update(self, frame: BearingFrame) -> FrameResult:
-        """Fuse one camera frame taken at the filter's current time."""
+        """Fuse one camera frame taken at the filter's current time, all or nothing."""
         if not isinstance(frame, BearingFrame):
             raise SampleError(f"expected a BearingFrame, got {type(frame).__name__}")
         if self.t is None or abs(frame.t - self.t) > TIME_TOLERANCE:
             raise TimeError(f"frame at {frame.t} but the filter is at {self.t}: predict to it first")
+        saved = self._save()
+        try:
+            result = self._update(frame)
+            self.state.check_health()
+        except NUMERICAL_ERRORS as e:
+            self._restore(saved)
+            self.counters["frames_rolled_back"] += 1
+            raise StateError(f"frame at {frame.t} rolled back: {e}") from None
+        self.counters["frames"] += 1
+        return result
+
+    def _save(self):
+        return (self.state.snapshot(), copy.deepcopy(self.initializer), dict(self.landmarks),
+                len(self.init_log), None if self._prior_xv is None else self._prior_xv.copy(),
+                Counter(self.counters))
+
+    def _restore(self, saved) -> None:
+        snap, initializer, landmarks, n_log, prior, counters = saved
+        self.state.restore(snap)
+        self.initializer = initializer
+        self.landmarks = landmarks
+        del self.init_log[n_log:]
+        self._prior_xv = prior
+        self.counters = counters
+
+    def snapshot(self):
+        """Everything an update changes, to go back to with ``restore`` (a known-good point)."""
+        return (self.t, self._save())
+
+    def restore(self, snap) -> None:
+        self.t, saved = snap[0], snap[1]
+        self._restore((saved[0], copy.deepcopy(saved[1]), dict(saved[2]), saved[3], saved[4], Counter(saved[5])))
+
+    def reanchor(self, t: float, sigmas) -> None:
+        """Continue on a new clock at ``t`` after an outage or a clock jump: the vehicle's
+        covariance grows by ``sigmas`` (independent, per vehicle state), the map and every
+        correlation are kept, and the candidates' times move with the clock."""
+        t = float(t)
+        if not math.isfinite(t):
+            raise TimeError(f"cannot re-anchor at t={t}")
+        s = np.asarray(sigmas, dtype=float)
+        if s.shape != (N_VEHICLE,) or not np.all(np.isfinite(s)) or np.any(s < 0):
+            raise ValueError(f"re-anchor sigmas must be {N_VEHICLE} finite values >= 0")
+        if self.t is not None:
+            self.initializer.shift_time(t - self.t)
+        self.state.inflate_vehicle(s)
+        self._prior_xv = None
+        self.t = t
+        self.counters["reanchored"] += 1
+
+    def _update(self, frame: BearingFrame) -> FrameResult:
         sigma = self.config.sigma_bearing if frame.sigma is None else frame.sigma
         R = sigma * sigma
         if self.fej and self._prior_xv is None:
@@ -137,8 +207,6 @@ class EkfSlam:
         result.statuses += self.fuse(rows)
         if unmapped:
             result.statuses += self.initializer.process(self, frame.t, frame.pan, sigma, unmapped)
-        self.state.check_health()
-        self.counters["frames"] += 1
         return result
 
     def bearing_row(self, source_id, kind, z, pan, R, clone_key, lm_key) -> Row:

@@ -40,6 +40,12 @@ class Sequencer:
         self.filt.predict(imu)
         return results
 
+    def clear(self) -> int:
+        """Drop the waiting frames (their clock is gone); returns how many."""
+        n = len(self._frames)
+        self._frames.clear()
+        return n
+
     @property
     def waiting(self) -> int:
         return len(self._frames)

@@ -181,10 +181,73 @@ class State:
         P += P.T
         P *= 0.5
 
+    # --- transactions ------------------------------------------------------------------------
+    def snapshot(self) -> "StateSnapshot":
+        """A copy of the live state, to restore if an update turns out unhealthy."""
+        n = self.n
+        return StateSnapshot(
+            n,
+            self._x[:n].copy(),
+            self._P[:n, :n].copy(),
+            {k: Block(b.offset, b.size) for k, b in self._blocks.items()},
+            dict(self._first),  # first estimates are replaced, never changed in place
+            None if self._phi is None else self._phi.copy(),
+        )
+
+    def restore(self, snap: "StateSnapshot") -> None:
+        n = snap.n
+        self._x[:n] = snap.x
+        self._P[:n, :n] = snap.P
+        self.n = n
+        self._blocks = {k: Block(b.offset, b.size) for k, b in snap.blocks.items()}
+        self._first = dict(snap.first)
+        self._phi = None if snap.phi is None else snap.phi.copy()
+
+    # --- health ------------------------------------------------------------------------------
     def check_health(self) -> None:
-        P = self.P
+        """Cheap checks, O(n): a finite mean, finite and positive variances, and every 2x2
+        landmark block and the vehicle block positive definite (a full Cholesky of P would cost
+        O(n^3) per frame; see docs/reliability.md). Applies no pending prediction (reads never
+        change the arithmetic): the cross block and ``Phi`` are checked as they stand."""
+        n = self.n
+        P = self._P[:n, :n]
         d = np.diag(P)
         if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(d))):
             raise StateError("non-finite state or covariance")
         if np.any(d <= 0.0):
             raise StateError(f"non-positive variance at index {int(np.argmin(d))}")
+        try:
+            np.linalg.cholesky(P[:N_VEHICLE, :N_VEHICLE])
+        except np.linalg.LinAlgError:
+            raise StateError("vehicle covariance is not positive definite") from None
+        if not np.all(np.isfinite(P[:N_VEHICLE, :])) or (self._phi is not None and not np.all(np.isfinite(self._phi))):
+            raise StateError("non-finite vehicle cross-covariance")
+        offs = np.array([b.offset for b in self._blocks.values() if b.size == 2], dtype=np.intp)
+        if offs.size:
+            det = d[offs] * d[offs + 1] - P[offs, offs + 1] * P[offs + 1, offs]
+            if np.any(~(det > 0.0)):
+                raise StateError("a landmark covariance is not positive definite")
+
+    def is_healthy(self) -> bool:
+        try:
+            self.check_health()
+        except StateError:
+            return False
+        return True
+
+    def inflate_vehicle(self, sigmas) -> None:
+        """Add independent noise of standard deviations ``sigmas`` to the vehicle states: the
+        covariance stays positive definite and the map and its correlations are kept."""
+        self.flush()
+        v = np.square(np.asarray(sigmas, dtype=float))
+        self._P[np.arange(N_VEHICLE), np.arange(N_VEHICLE)] += v
+
+
+@dataclass(slots=True)
+class StateSnapshot:
+    n: int
+    x: np.ndarray
+    P: np.ndarray
+    blocks: dict
+    first: dict
+    phi: np.ndarray | None

@@ -84,7 +84,9 @@ async def test_sim_service_subscriber_end_to_end(endpoint, tmp_path):
         # Queryables answer with the latest; the liveliness token is there while it runs.
         (state,) = await get(client, keys.state)
         (map_msg,) = await get(client, keys.map)
-        assert state["status"] == "tracking" and state["v"] == protocol.VERSION
+        # The inputs stopped 0.5 s ago: the latest state says so rather than claim tracking.
+        assert state["status"] == "stale" and "imu_stale" in state["flags"] and state["age"] > 0.4
+        assert state["v"] == protocol.VERSION
         assert len(await alive(client, keys.alive)) == 1
         truth_map = {i: np.array([x, y]) for i, x, y in (await get(client, keys.truth_map))[0]["landmarks"]}
         pub_task.cancel()
@@ -96,6 +98,8 @@ async def test_sim_service_subscriber_end_to_end(endpoint, tmp_path):
         errs = position_errors(col.msgs["state"], col.msgs["truth"])
         diag = col.msgs["diagnostics"][-1]
         assert errs.size > 20
+        live = [m["status"] for m in col.msgs["state"] if m["t"] is not None and m["t"] > 5.0]
+        assert live.count("tracking") > 0.8 * len(live), set(live)
         assert np.sqrt(np.mean(errs**2)) < 3.0 and errs[-1] < 4.0, (errs.max(), errs[-1], diag["rejected"])
         lm_err = [np.hypot(x - truth_map[i][0], y - truth_map[i][1]) for i, x, y, *_ in map_msg["landmarks"]]
         assert len(lm_err) >= 15 and np.median(lm_err) < 3.0
@@ -211,10 +215,14 @@ async def test_garbage_on_the_wire_is_counted_and_the_service_lives_on(endpoint)
         client.put(keys.bearings, protocol.pack({"t": 0.1, "pan": 0.0, "obs": [[1, "x"]]}))
         await asyncio.sleep(0.5)
         (state,) = await get(client, keys.state)
-        assert state["status"] == "dead_reckoning" and state["t"] == pytest.approx(0.2)
+        # No IMU for 0.5 s: stale, at the last good time (never "tracking", never frozen silently).
+        assert state["status"] == "stale" and state["t"] == pytest.approx(0.2)
         rejected = svc.engine.rejected
-        assert sum(v for k, v in rejected.items() if k.startswith("imu:")) == len(garbage)
-        assert sum(v for k, v in rejected.items() if k.startswith("bearings:")) == len(garbage) + 1
+        # The oversized payload is dropped on arrival by the inbox, without being held; counted.
+        dropped = svc.inbox.counters
+        assert dropped["dropped_too_large_imu"] == 1 and dropped["dropped_too_large_bearings"] == 1
+        assert sum(v for k, v in rejected.items() if k.startswith("imu:")) == len(garbage) - 1
+        assert sum(v for k, v in rejected.items() if k.startswith("bearings:")) == len(garbage)
         assert not task.done()
     finally:
         stop.set()

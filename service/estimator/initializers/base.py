@@ -74,3 +74,10 @@ class Initializer(ABC):
     def owns(self, source_id: int) -> bool:
         """True while this initializer tracks ``source_id`` (it is not yet a map landmark)."""
         return False
+
+    def candidate_count(self) -> int:
+        """How many ids are being initialized (cheap: for diagnostics)."""
+        return 0
+
+    def shift_time(self, dt: float) -> None:
+        """The filter's clock jumped by ``dt`` (a re-anchor): keep the candidates' ages."""

@@ -186,6 +186,16 @@ class DelayedInitializer(Initializer):
                 statuses += self._decide_now(filt, cand, "lost" if lost else "max_wait")
         return statuses
 
+    def candidate_count(self) -> int:
+        return len(self.candidates)
+
+    def shift_time(self, dt: float) -> None:
+        for cand in self.candidates.values():
+            cand.first_t += dt
+            cand.last_t += dt
+            for s in cand.stored:
+                s.t += dt
+
     def pending(self, filt) -> list[Pending]:
         out = []
         for cand in self.candidates.values():

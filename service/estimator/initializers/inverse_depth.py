@@ -100,6 +100,12 @@ class InverseDepthInitializer(Initializer):
             )
             self.counters["initialized"] += 1
 
+    def candidate_count(self) -> int:
+        return len(self.features)
+
+    def shift_time(self, dt: float) -> None:
+        self.features = {lid: (t + dt, n) for lid, (t, n) in self.features.items()}
+
     def pending(self, filt) -> list[Pending]:
         out = []
         for lid, (first_t, n) in self.features.items():
