@@ -86,6 +86,8 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "rate_hz": (100.0, "Hz", "IMU rate asked of the autopilot"),
         "system_id": (1, "", "the autopilot's MAVLink system id; other systems are ignored and counted"),
         "fallback_after": (3.0, "s", "without HIGHRES_IMU this long, ask for SCALED_IMU, then RAW_IMU"),
+        "link_timeout": (5.0, "s", "no message from the autopilot this long: the link is dead, reconnect with back-off"),
+        "retry_preferred_every": (10.0, "s", "on a fallback IMU message, ask for HIGHRES_IMU again this often"),
         "odometry_rate_hz": (0.0, "Hz", "send the estimate back as ODOMETRY at this rate (0: off)"),
         "gimbal_pan": (False, "", "frames without a pan get the gimbal's (GIMBAL_DEVICE_ATTITUDE_STATUS), interpolated"),
     },

@@ -25,6 +25,8 @@ class Flag(enum.IntFlag):
     OVERLOAD = 1 << 9  # input records dropped for the inbox's bounds
     CAMERA_CLOCK = 1 << 10  # frames keep failing the time checks: camera and IMU clocks disagree
     TICK_FAULT = 1 << 11  # an unexpected exception in the loop was caught and counted
+    IMU_CLOCK_RATE = 1 << 12  # the IMU source's clock runs at another rate (SITL --speedup): unsupported
+    IMU_LINK_DOWN = 1 << 13  # the IMU driver's link is down and reconnecting
 
 
 #: Flags that describe an event rather than a condition: held for ``hold`` seconds.
@@ -105,7 +107,7 @@ def status(word: int, started: bool, healthy: bool, mapped: bool) -> str:
     if not mapped:
         return "dead_reckoning"
     if word & (Flag.INNOVATION_FAILURES | Flag.CAMERA_STALE | Flag.CAMERA_CLOCK | Flag.CLOCK_JUMP
-               | Flag.NUMERICAL_FAULT | Flag.FILTER_RESET):
+               | Flag.NUMERICAL_FAULT | Flag.FILTER_RESET | Flag.IMU_CLOCK_RATE | Flag.IMU_LINK_DOWN):
         return "degraded"
     return "tracking"
 

@@ -41,7 +41,8 @@ def make_imu_driver(cfg: ServiceConfig, session, inbox):
 
         m = cfg.section("mavlink")
         return MavlinkImuDriver(inbox, m["url"], rate_hz=m["rate_hz"], fallback_after=m["fallback_after"],
-                                odometry_rate_hz=m["odometry_rate_hz"], system_id=m["system_id"])
+                                odometry_rate_hz=m["odometry_rate_hz"], system_id=m["system_id"],
+                                link_timeout=m["link_timeout"], retry_preferred_every=m["retry_preferred_every"])
     raise RuntimeError(f"imu.source {source!r}: unknown")
 
 
@@ -61,6 +62,7 @@ class Service:
         self.started = asyncio.Event()
         self.stop_event: asyncio.Event | None = None
         self.tick_faults = 0
+        self._imu_reports_link = False
         self.backlog = 0
         self._dropped_seen = 0
         self._budget_s = cfg.section("loop")["tick_budget"] / cfg.section("loop")["rate_hz"]
@@ -81,6 +83,7 @@ class Service:
         self.camera = ZenohCameraDriver(s, k, self.inbox)
         use_gimbal = self.cfg.section("imu")["source"] == "mavlink" and self.cfg.section("mavlink")["gimbal_pan"]
         self.pan_at = self.imu.pan.at if use_gimbal else None
+        self._imu_reports_link = self.cfg.section("imu")["source"] == "mavlink"
         self.pubs = {name: s.declare_publisher(getattr(k, name)) for name in ("state", "map", "diagnostics", "status")}
         self.queryables = [
             s.declare_queryable(k.state, self._on_query, complete=True),
@@ -120,6 +123,10 @@ class Service:
         eng = self.engine
         self.imu.pump()
         self.camera.pump()
+        if self._imu_reports_link:
+            st = self.imu.stats()  # a MAVLink link's health becomes the estimator's
+            eng.health.set(Flag.IMU_CLOCK_RATE, bool(st.get("clock_rate_mismatch")))
+            eng.health.set(Flag.IMU_LINK_DOWN, st.get("link") == "down")
         # Inputs for at most the tick budget: the rest waits in the inbox (which is bounded and
         # drops the excess), so a flood can slow fusion but never stop publication.
         deadline = time.perf_counter() + self._budget_s
