@@ -33,6 +33,7 @@ def _overrides(args) -> dict:
     put("loop", "rate_hz", None if args.rate is None else str(args.rate))
     put("loop", "latency", None if args.latency is None else str(args.latency))
     put("initializer", "name", args.initializer)
+    put("checkpoint", "path", getattr(args, "checkpoint", None))
     for item in args.set or []:
         key, sep, value = item.partition("=")
         section, dot, name = key.partition(".")
@@ -70,6 +71,38 @@ def _load_config(args):
         return load(args.config, overrides=_overrides(args))
     except ConfigError as e:
         raise SystemExit(f"bslam: configuration error: {e}") from None
+
+
+def _resume(cfg, wanted: bool):
+    """``bslam run --resume``: the checkpoint, read and checked before anything starts, and the
+    configuration to run with (the checkpoint's filter and initializer sections: the map was
+    built with them). A missing file starts afresh; a bad one refuses to start."""
+    if not wanted:
+        return cfg, None
+    from .checkpoint import CheckpointError, read
+    from .config import ConfigError, ServiceConfig
+
+    path = cfg.section("checkpoint")["path"]
+    if not path:
+        raise SystemExit("bslam: --resume needs a checkpoint file (--checkpoint FILE or checkpoint.path)")
+    if not os.path.exists(path):
+        logging.getLogger("bslam").warning("no checkpoint at %s: starting with an empty map", path)
+        return cfg, None
+    try:
+        ck = read(path)
+    except CheckpointError as e:
+        logging.getLogger("bslam").error("cannot resume: %s", e)
+        raise SystemExit(f"bslam: cannot resume from checkpoint {e} (move the file away to start afresh)") from None
+    raw = {**cfg.raw, "filter": ck.config.raw["filter"], "initializer": ck.config.raw["initializer"]}
+    if raw != cfg.raw:
+        logging.getLogger("bslam").warning("the checkpoint's filter/initializer configuration differs from this one: using the checkpoint's")
+    try:
+        cfg = ServiceConfig.from_dict(raw)
+    except ConfigError as e:
+        raise SystemExit(f"bslam: cannot resume from checkpoint {path}: {e}") from None
+    logging.getLogger("bslam").info("resuming from %s (t=%s, %d landmarks, written by %s)", path, ck.t,
+                                    len(ck.landmark_ids), ck.package)
+    return cfg, ck
 
 
 def _default_connect() -> list[str]:
@@ -119,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
 
     p_run = sub.add_parser("run", help="run the estimator service")
     _add_run_flags(p_run)
+    p_run.add_argument("--checkpoint", metavar="FILE", help="checkpoint the filter (the map) to FILE (checkpoint.path)")
+    p_run.add_argument("--resume", action="store_true", help="restore the filter from the checkpoint file at start, if it exists (a corrupt or incompatible one: refused)")
 
     p_sim = sub.add_parser("sim", help="publish a simulated vehicle's IMU, camera and truth")
     _add_tool_flags(p_sim, listen=True)
@@ -179,11 +214,12 @@ def main(argv: list[str] | None = None) -> int:
         from .loop import Service, install_signal_handlers
 
         cfg = _load_config(args)
+        cfg, resume = _resume(cfg, args.resume)
 
         async def serve():
             stop = asyncio.Event()
             install_signal_handlers(stop)
-            await Service(cfg, record_path=args.record).run(stop)
+            await Service(cfg, record_path=args.record, resume=resume).run(stop)
 
         try:
             asyncio.run(serve())

@@ -70,6 +70,8 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "gap_max_speed": (10.0, "m/s", "cap on the velocity sigma grown by an outage"),
         "unknown_gap": (10.0, "s", "outage assumed when a clock jump hides its length"),
         "snapshot_interval": (5.0, "s", "a known-good copy of the filter is kept this often (data time) for repairs"),
+        "relocalized_sigma": (2.0, "m", "after a reset, relocalized once the position sigma is under this (or back near its value before)"),
+        "divergence_recovery_interval": (30.0, "s", "at most one divergence recovery this often (data time)"),
         "divergence_recovery_gap": (2.0, "s", "a divergence grows the vehicle covariance as an outage this long would"),
     },
     "imu": {
@@ -102,6 +104,10 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "jacobians": ("fej", "", "fej (first-estimates) or standard"),
         "x0": ([0.0, 0.0, 0.0, 0.0, 0.0], "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),
         "sigma0": ([math.radians(0.1), 0.01, 0.01, 0.01, 0.01], "same", "initial standard deviations"),
+    },
+    "checkpoint": {
+        "path": ("", "", "checkpoint file of the filter (the map), for bslam run --resume; empty: off (docs/checkpoint.md)"),
+        "interval": (5.0, "s", "a checkpoint is written this often (wall clock) and at a clean shutdown"),
     },
     "initializer": {
         "name": ("constrained", "", "constrained, parallax-threshold, first-pair or inverse-depth"),
@@ -233,6 +239,8 @@ class ServiceConfig:
                 raise ConfigError(f"health.{k}: must be > 0, got {v}")
         if cfg["imu"]["source"] not in ("zenoh", "sim", "mavlink"):
             raise ConfigError(f"imu.source: must be zenoh, sim or mavlink, got {cfg['imu']['source']!r}")
+        if not cfg["checkpoint"]["interval"] > 0:
+            raise ConfigError(f"checkpoint.interval: must be > 0 s, got {cfg['checkpoint']['interval']}")
         if cfg["sim"]["speed"] <= 0:
             raise ConfigError(f"sim.speed: must be > 0, got {cfg['sim']['speed']}")
         try:

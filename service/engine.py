@@ -58,8 +58,13 @@ class Engine:
         self.monitor = InnovationMonitor()
         self.snapshot_interval = h["snapshot_interval"]
         self.recovery_gap = h["divergence_recovery_gap"]
+        self.relocalized_sigma = h["relocalized_sigma"]
+        self.recovery_interval = h["divergence_recovery_interval"]
+        self._last_recovery_t: float | None = None
         self._good = (None, self.filt.snapshot())  # (data time, known-good filter) for repairs
         self._reloc_sigma: float | None = None  # position sigma to get back under, after a reset
+        self._sigma_good = self._position_sigma()
+        self._resets_seen = 0
         self.rejected: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.recoveries: Counter[str] = Counter()
@@ -121,34 +126,83 @@ class Engine:
         results = list(self.fusion.results)
         self.fusion.results.clear()
         for r in results:
-            gated = [not st.fused for st in r.statuses if st.kind == "landmark"]
-            failing, due = self.monitor.add_frame(gated)
+            mapped = [st for st in r.statuses if st.kind == "landmark"]
+            failing, due = self.monitor.add_frame([not st.fused for st in mapped], self._coherent(mapped))
             self.health.set(Flag.INNOVATION_FAILURES, failing)
-            if due:
+            if due and self._may_recover():
                 self._recover("divergence", self.gap_model.sigmas(self.recovery_gap))
+            elif due:
+                self.recoveries["divergence_withheld"] += 1
         self._results += results
         del self._results[:-256]
         filt = self.filt
         if repair and not filt.state.is_healthy():
             self._repair()
+        resets = self.health.counts.get("filter_reset", 0)
+        if resets != self._resets_seen:  # the fusion re-anchored or bridged a long outage
+            self._resets_seen = resets
+            if self._reloc_sigma is None:
+                self._reloc_sigma = self._relocalized_bound(self._sigma_good)
         if self._reloc_sigma is not None and self._position_sigma() <= self._reloc_sigma:
             self._reloc_sigma = None
         self.health.set(Flag.RELOCALIZING, self._reloc_sigma is not None)
         t_good = self._good[0]
         if filt.t is not None and (t_good is None or filt.t - t_good >= self.snapshot_interval or filt.t < t_good):
-            if filt.state.is_healthy():
+            if filt.state.is_healthy() and self._reloc_sigma is None:
                 self._good = (filt.t, filt.snapshot())
+                self._sigma_good = self._position_sigma()
+
+    def _relocalized_bound(self, sigma_before: float) -> float:
+        """Relocalized once the position sigma is back within twice (plus 0.5 m) its value
+        before the fault, or under ``health.relocalized_sigma``."""
+        return max(2.0 * sigma_before + 0.5, self.relocalized_sigma)
 
     def _position_sigma(self) -> float:
         P = self.filt.state.P_vehicle
         return math.sqrt(max(P[3, 3], P[4, 4], 0.0))
 
+    def _coherent(self, mapped) -> bool | None:
+        """Does one small pose error (heading, x, y) explain this frame's bearing innovations?
+        Least squares on ``nu ~ Z_pose d``; coherent when the residual is at the noise level."""
+        if len(mapped) < 5:
+            return None
+        x = self.filt.state.x
+        rows, nu, var = [], [], []
+        for st in mapped:
+            key = self.filt.landmarks.get(st.source_id)
+            if key is None or not (math.isfinite(st.innovation) and st.innovation_variance > 0):
+                continue
+            lx, ly = self.filt.state.mean(key)
+            dx, dy = lx - x[vehicle.X], ly - x[vehicle.Y]
+            r2 = dx * dx + dy * dy
+            if r2 <= 1e-9:
+                continue
+            rows.append((-1.0, dy / r2, -dx / r2))
+            nu.append(st.innovation)
+            var.append(st.innovation_variance)
+        if len(rows) < 5:
+            return None
+        w = 1.0 / np.sqrt(np.array(var))
+        H, v = np.array(rows) * w[:, None], np.array(nu) * w
+        d, *_ = np.linalg.lstsq(H, v, rcond=None)
+        residual = float(np.sum((v - H @ d) ** 2)) / (len(v) - 3)
+        return residual < 3.0
+
+    def _may_recover(self) -> bool:
+        """One divergence recovery per ``recovery_interval`` of data time: grown covariance
+        lets more bearings through the gate, so repeated growth under bearings that are wrong
+        (not a vehicle that is lost) would let them pull the state anywhere."""
+        t, last = self.filt.t, self._last_recovery_t
+        return t is not None and (last is None or t - last >= self.recovery_interval or t < last)
+
     def _recover(self, why: str, sigmas) -> None:
+        self._last_recovery_t = self.filt.t
         before = self._position_sigma()
         self.filt.state.inflate_vehicle(sigmas)
         self.recoveries[why] += 1
         self.health.event(Flag.FILTER_RESET, self.filt.t)
-        self._reloc_sigma = max(1.5 * before, 0.5) if math.isfinite(before) else 1.0
+        self._resets_seen = self.health.counts.get("filter_reset", 0)
+        self._reloc_sigma = self._relocalized_bound(before if math.isfinite(before) else 0.0)
         log.warning("recovery (%s): vehicle covariance grown, map kept; relocalizing", why)
 
     def _repair(self) -> None:
@@ -167,8 +221,29 @@ class Engine:
         self.recoveries["repair"] += 1
         self.health.event(Flag.NUMERICAL_FAULT, filt.t)
         self.health.event(Flag.FILTER_RESET, filt.t)
-        self._reloc_sigma = 1.5 * self._position_sigma()
+        self._resets_seen = self.health.counts.get("filter_reset", 0)
+        self._reloc_sigma = self._relocalized_bound(self._sigma_good)
         log.error("numerical fault: the filter state was repaired from its copy at t=%s", t_good)
+
+    # --- restart from a checkpoint (service/checkpoint.py) -----------------------------------
+    def restore(self, ck) -> None:
+        """Continue from a read checkpoint: a fresh filter built from it replaces this one (so a
+        bad checkpoint raises CheckpointError before anything changes); the first IMU sample
+        re-anchors it, growing the vehicle covariance by the outage, and it relocalizes on the
+        restored map."""
+        filt = ck.make_filter()
+        self.filt = self.fusion.filt = self.fusion.sequencer.filt = filt
+        self._good = (filt.t, filt.snapshot())
+        self._sigma_good = self._position_sigma()
+        self.fusion.resume(filt.t, self._resumed)
+        log.warning("resumed from a checkpoint at t=%s: %d landmarks, %d candidates", filt.t,
+                    len(filt.landmarks), filt.initializer.candidate_count())
+
+    def _resumed(self, sigma_before: float) -> None:
+        bound = getattr(self, "_relocalized_bound", None)
+        self._reloc_sigma = bound(sigma_before) if bound else max(1.5 * sigma_before, 0.5)
+        self._resets_seen = self.health.counts.get("filter_reset", 0)
+        self.recoveries["resume"] += 1
 
     # --- output ------------------------------------------------------------------------------
     def health_word(self, wall: float | None = None) -> int:

@@ -34,11 +34,17 @@ class GapModel:
     max_speed: float = 10.0  # m/s: caps the velocity sigma
     unknown_gap: float = 10.0  # s: the outage assumed when a clock jump hides its length
 
-    def sigmas(self, gap: float, speed_sigma: float = 0.0) -> np.ndarray:
+    #: s: a forward outage up to this long is bridged (the mean carried on the held inputs);
+    #: a longer one, or a clock that went backwards, only re-anchors.
+    max_bridge: float = 60.0
+
+    def sigmas(self, gap: float, speed_sigma: float = 0.0, speed: float = 0.0) -> np.ndarray:
+        """``speed``: the part of the motion the mean could not follow (0 when it was carried
+        through the gap, the vehicle's speed when the gap's length is unknown)."""
         gap = max(0.0, float(gap))
         s_psi = min(self.yaw_rate * gap, math.pi)
         s_v = min(self.accel * gap, self.max_speed)
-        s_p = min((speed_sigma + 0.5 * self.accel * gap) * gap, self.max_speed * gap)
+        s_p = min((speed + speed_sigma + 0.5 * self.accel * gap) * gap, self.max_speed * gap)
         return np.array([s_psi, s_v, s_v, s_p, s_p])
 
 
@@ -60,10 +66,12 @@ class FusionBuffer:
         self._other_timeline: list[ImuSample] = []  # consistent samples off the current clock
         self._frame_times: deque[float] = deque(maxlen=64)  # recently accepted frames
         self.latest_imu_t: float | None = None
+        self._on_clock = 0  # samples accepted on the current clock
         self.rejected: Counter[str] = Counter()
         self.accepted: Counter[str] = Counter()
         self.results: deque[FrameResult] = deque(maxlen=256)  # fused frames not yet published
         self.last_error: str | None = None
+        self._resume: tuple | None = None  # (checkpoint time, callback): see resume()
 
     # --- input -------------------------------------------------------------------------------
     def add(self, sample: ImuSample | BearingFrame) -> str | None:
@@ -76,6 +84,8 @@ class FusionBuffer:
         return reason
 
     def _add_imu(self, s: ImuSample) -> str | None:
+        if self._resume is not None and self.latest_imu_t is None:
+            self._resume_reanchor(s)
         latest = self.latest_imu_t
         if latest is None or latest < s.t <= latest + self.max_future:
             self._other_timeline.clear()
@@ -96,7 +106,15 @@ class FusionBuffer:
         return "imu_not_increasing" if s.t <= latest else "imu_time_jump"
 
     def _accept_imu(self, s: ImuSample) -> None:
+        last = self.latest_imu_t if self.latest_imu_t is not None else self.filt.t
+        if last is not None and s.t - last > self.filt.config.max_dt:
+            # Flagged on arrival, not when the gap reaches the fusion horizon: the output
+            # predictor publishes across it at once.
+            self.health.event(Flag.IMU_GAP_BRIDGED, s.t)
+            if s.t - last > 1.0:
+                self.health.event(Flag.FILTER_RESET, s.t)
         self.latest_imu_t = s.t
+        self._on_clock += 1
         self._imu.append(s)
         self._fuse_to(s.t - self.latency)
 
@@ -124,19 +142,61 @@ class FusionBuffer:
         self.rejected["frame_dropped_reanchor"] += self.sequencer.clear()
         self._frame_times.clear()
         t0 = samples[0].t
-        gap = t0 - old if old is not None and t0 > old else self.gap_model.unknown_gap
-        self._reanchor_filter(t0, gap)
-        self.rejected["imu_reanchored"] += 1
-        self.health.event(Flag.CLOCK_JUMP, t0)
+        if self._on_clock < self.rejoin_after:
+            # The old clock had fewer samples than the new one needs to be believed: it was
+            # the outlier (a stray sample before the stream began). Nothing was integrated on
+            # it, so the filter only takes the new time.
+            if self.filt.t is not None:
+                self.filt.reanchor(t0, np.zeros(vehicle.N_VEHICLE))
+            self.rejected["imu_clock_outlier"] += 1
+        elif old is not None and self.filt.t is not None and 0.0 < t0 - self.filt.t <= self.gap_model.max_bridge:
+            # The same clock after a long outage: the bridge in _advance carries the mean on
+            # the first new sample's inputs and grows the covariance by the gap.
+            self.rejected["imu_outage_rejoined"] += 1
+        else:
+            self._reanchor_filter(t0, self.gap_model.unknown_gap if old is None or t0 <= old else t0 - old,
+                                  speed_unknown=True)
+            self.rejected["imu_reanchored"] += 1
+            self.health.event(Flag.CLOCK_JUMP, t0)
         self.latest_imu_t = None
+        # The samples held off the old clock were counted as rejected when they came: they
+        # are fused after all, and counted again as re-admitted (the last one is this call's).
+        self.accepted["imu_readmitted"] += len(samples) - 1
+        self._on_clock = 0
         for s in samples:
             self._accept_imu(s)
 
-    def _reanchor_filter(self, t: float, gap: float) -> None:
+    def _reanchor_filter(self, t: float, gap: float, speed_unknown: bool = False) -> None:
         filt = self.filt
-        speed_sigma = math.sqrt(max(filt.state.P_vehicle[1, 1], filt.state.P_vehicle[2, 2], 0.0))
-        filt.reanchor(t, self.gap_model.sigmas(gap, speed_sigma))
+        Pvv, xv = filt.state.P_vehicle, filt.state.x
+        speed_sigma = math.sqrt(max(Pvv[1, 1], Pvv[2, 2], 0.0))
+        speed = math.hypot(xv[1], xv[2]) if speed_unknown else 0.0
+        filt.reanchor(t, self.gap_model.sigmas(gap, speed_sigma, speed if math.isfinite(speed) else 0.0))
         self.health.event(Flag.FILTER_RESET, t)
+
+    # --- resume from a checkpoint (service/checkpoint.py) ------------------------------------
+    def resume(self, t: float | None, on_reanchor=None) -> None:
+        """The filter was restored from a checkpoint taken at data time ``t``: the first IMU
+        sample re-anchors it there (never bridged on held inputs: the outage may be long and the
+        vehicle moved), the vehicle covariance grown by the outage; ``on_reanchor(sigma)`` is
+        then called with the position sigma from before."""
+        self._resume = None if t is None else (float(t), on_reanchor)
+
+    def _resume_reanchor(self, s: ImuSample) -> None:
+        (t_ck, callback), self._resume = self._resume, None
+        filt = self.filt
+        gap = s.t - t_ck if s.t > t_ck else self.gap_model.unknown_gap
+        Pvv, xv = filt.state.P_vehicle, filt.state.x
+        before = math.sqrt(max(Pvv[3, 3], Pvv[4, 4], 0.0))
+        sig = self.gap_model.sigmas(gap, math.sqrt(max(Pvv[1, 1], Pvv[2, 2], 0.0)))
+        speed = math.hypot(xv[1], xv[2])  # the mean stays put while the vehicle moved
+        if math.isfinite(speed):
+            sig[3:] = np.minimum(sig[3:] + speed * gap, self.gap_model.max_speed * gap)
+        filt.reanchor(s.t, sig)
+        self.rejected["imu_resumed"] += 1
+        self.health.event(Flag.FILTER_RESET, s.t)
+        if callback is not None:
+            callback(before)
 
     # --- fusion ------------------------------------------------------------------------------
     def _fuse_to(self, horizon: float) -> None:
@@ -166,14 +226,18 @@ class FusionBuffer:
             # filter accepts (frames inside the gap are fused on the way), and grow the
             # covariance for the inputs nobody measured.
             self.rejected["imu_gap"] += 1
-            self.health.event(Flag.IMU_GAP_BRIDGED, s.t)
             t0 = filt.t
             steps = math.ceil(gap / max_dt)
-            for i in range(1, steps):
-                bridge = ImuSample(t0 + gap * i / steps, s.wz, s.fx, s.fy)
-                self.results.extend(self.sequencer.add_imu(bridge))
             speed_sigma = math.sqrt(max(filt.state.P_vehicle[1, 1], filt.state.P_vehicle[2, 2], 0.0))
-            filt.state.inflate_vehicle(self.gap_model.sigmas(gap, speed_sigma))
+            grown = np.zeros(vehicle.N_VEHICLE)
+            for i in range(1, steps + 1):
+                # Grow step by step, so frames inside the gap see the uncertainty of their time.
+                target = np.square(self.gap_model.sigmas(gap * i / steps, speed_sigma))
+                filt.state.inflate_vehicle(np.sqrt(np.maximum(target - grown, 0.0)))
+                grown = target
+                if i < steps:
+                    bridge = ImuSample(t0 + gap * i / steps, s.wz, s.fx, s.fy)
+                    self.results.extend(self.sequencer.add_imu(bridge))
         self.results.extend(self.sequencer.add_imu(s))
 
     def flush(self) -> None:
@@ -193,13 +257,22 @@ class FusionBuffer:
                 return None, xv, P
             t = pending.pop(0).t  # the first sample starts the clock, as it will in the filter
         density = filt.propagator.imu_density
+        max_dt = filt.config.max_dt
         for s in pending:
             dt = s.t - t
-            if dt <= 0.0 or dt > filt.config.max_dt:
+            if dt <= 0.0:
                 continue
+            # As the fused path does: a gap is crossed in equal steps on the sample's inputs,
+            # and the covariance grows by the gap model.
+            steps = max(1, math.ceil(dt / max_dt))
             try:
-                xv_next, F_x, F_u = vehicle.propagate(xv, (s.wz, s.fx, s.fy), dt)
-                P_next = F_x @ P @ F_x.T + F_u @ vehicle.input_noise(density, dt) @ F_u.T
+                xv_next, P_next = xv, P
+                for _ in range(steps):
+                    xv_next, F_x, F_u = vehicle.propagate(xv_next, (s.wz, s.fx, s.fy), dt / steps)
+                    P_next = F_x @ P_next @ F_x.T + F_u @ vehicle.input_noise(density, dt / steps) @ F_u.T
+                if dt > max_dt:
+                    speed_sigma = math.sqrt(max(P[1, 1], P[2, 2], 0.0))
+                    P_next = P_next + np.diag(np.square(self.gap_model.sigmas(dt, speed_sigma)))
             except (ArithmeticError, ValueError):
                 break
             if not (np.all(np.isfinite(xv_next)) and np.all(np.isfinite(P_next))):

@@ -123,19 +123,28 @@ class InnovationMonitor:
         self.max_rejected = max_rejected
         self.patience = patience  # consecutive failing frames before a recovery
         self.failing_frames = 0
+        self.coherent_frames = 0
 
-    def add_frame(self, gated: list[bool]) -> tuple[bool, bool]:
-        """``gated``: per mapped bearing of one frame, True if the gate rejected it.
-        Returns (failing now, recovery due)."""
+    def add_frame(self, gated: list[bool], coherent: bool | None = None) -> tuple[bool, bool]:
+        """``gated``: per mapped bearing of one frame, True if the gate rejected it;
+        ``coherent``: whether one vehicle-pose error explains the frame's innovations (None:
+        too few bearings to tell). Returns (failing now, recovery due). A recovery is due only
+        for a lost vehicle (failing frames whose innovations are coherent), never for bearings
+        that disagree among themselves (wrong associations, hostile frames): growing the
+        covariance would let those through the gate."""
         if not gated:
             return self.failing, False
         self.window.extend(gated)
         failing = self.failing
-        self.failing_frames = self.failing_frames + 1 if failing else 0
-        due = self.failing_frames >= self.patience
+        if failing:
+            self.failing_frames += 1
+            self.coherent_frames += coherent is True
+        else:
+            self.failing_frames = self.coherent_frames = 0
+        due = self.failing_frames >= self.patience and self.coherent_frames * 2 > self.failing_frames
         if due:
             self.window.clear()
-            self.failing_frames = 0
+            self.failing_frames = self.coherent_frames = 0
         return failing, due
 
     @property

@@ -47,9 +47,17 @@ def make_imu_driver(cfg: ServiceConfig, session, inbox):
 
 
 class Service:
-    def __init__(self, cfg: ServiceConfig, record_path: str | None = None, session=None):
+    def __init__(self, cfg: ServiceConfig, record_path: str | None = None, session=None, resume=None):
         self.cfg = cfg
         self.engine = Engine(cfg)
+        if resume is not None:  # a checkpoint read by service.checkpoint.read
+            self.engine.restore(resume)
+        ck = cfg.raw.get("checkpoint", {})
+        self.checkpointer = None
+        if ck.get("path"):
+            from .checkpoint import Writer
+
+            self.checkpointer = Writer(ck["path"], ck["interval"], cfg.raw, {"vehicle": cfg.keys.vehicle})
         self._own_session = session is None
         self.session = session
         self.record_path = record_path
@@ -158,6 +166,8 @@ class Service:
             self._publish("diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats(), now))
             self._next_diag = now + 1.0 / self.cfg.section("loop")["diagnostics_rate_hz"]
         self._answer_queries()
+        if self.checkpointer is not None:
+            self.checkpointer.maybe_write(now, eng)
 
     def loop_stats(self) -> dict:
         elapsed = max(time.monotonic() - self._t_start, 1e-9)
@@ -169,6 +179,7 @@ class Service:
             "max_tick_ms": round(1000 * self.max_tick_s, 3),
             "tick_faults": self.tick_faults,
             "backlog": self.backlog,
+            "checkpoint": None if self.checkpointer is None else self.checkpointer.stats(),
         }
 
     def input_stats(self) -> dict:
@@ -225,6 +236,12 @@ class Service:
                 self._publish("map", self.engine.map_message())
                 self._publish("diagnostics", self.engine.diagnostics(self.loop_stats(), self.input_stats(), now))
         finally:
+            if getattr(self, "checkpointer", None) is not None:  # the last one, after the final fuse
+                try:
+                    self.engine.finish()
+                    self.checkpointer.close(self.engine)
+                except Exception as e:
+                    log.error("final checkpoint: %s: %s", type(e).__name__, e)
             if self.recorder:
                 self.recorder.close()
             for d in ("imu", "camera"):

@@ -171,7 +171,8 @@ class EkfSlam:
 
     def restore(self, snap) -> None:
         self.t, saved = snap[0], snap[1]
-        self._restore((saved[0], copy.deepcopy(saved[1]), dict(saved[2]), saved[3], saved[4], Counter(saved[5])))
+        # The counters are a history of what happened, not state: they survive a restore.
+        self._restore((saved[0], copy.deepcopy(saved[1]), dict(saved[2]), saved[3], saved[4], self.counters))
 
     def reanchor(self, t: float, sigmas) -> None:
         """Continue on a new clock at ``t`` after an outage or a clock jump: the vehicle's
