@@ -1,7 +1,13 @@
 # bearing-slam estimator service.
 #
 #   docker build --network host -t bearing-slam:latest .      (or simply: .ci/container.sh)
-#   docker run --rm --network host bearing-slam:latest          (serves zenoh on $BSLAM_LISTEN)
+#   docker run --rm --network host --read-only -v bslam-state:/var/lib/bslam bearing-slam:latest
+#
+# Safe by default: it listens on the host's loopback only (BSLAM_LISTEN=tcp/127.0.0.1:7447), so
+# nothing off the machine can read or inject; to serve a network, give it an authenticated zenoh
+# configuration (docs/security.md: mTLS + access control) and a tls/ endpoint. The root
+# filesystem can be read-only: the service writes only its checkpoint, to /var/lib/bslam (a
+# volume), and `--resume` restores the map from it after a restart (docs/checkpoint.md).
 #
 # Works with the classic builder (no BuildKit features) and builds the same here and on a machine
 # with normal internet access:
@@ -32,7 +38,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1 \
     OPENBLAS_NUM_THREADS=1 \
-    BSLAM_LISTEN=tcp/0.0.0.0:7447
+    BSLAM_LISTEN=tcp/127.0.0.1:7447
 
 
 # The sources, gathered in an empty stage so that copying them costs almost nothing.
@@ -42,6 +48,7 @@ COPY pyproject.toml README.md /src/
 COPY service/ /src/service/
 COPY drivers/ /src/drivers/
 COPY sim/ /src/sim/
+COPY config/zenoh/ /src/zenoh-configs/
 
 
 FROM base AS build
@@ -73,11 +80,15 @@ RUN set -eu; \
 # under vfs costs a full copy of the filesystem (~20 s each on top of the 540 MB venv): so the
 # runtime settings come first, on the small base (cached across source edits), and the venv last.
 FROM base
+RUN install -d -o bslam -g bslam -m 0750 /var/lib/bslam
+COPY --from=src /src/zenoh-configs/ /usr/share/bslam/zenoh/
+ENV BSLAM_CHECKPOINT_PATH=/var/lib/bslam/checkpoint.bslam
+VOLUME /var/lib/bslam
 USER bslam
 WORKDIR /home/bslam
 EXPOSE 7447
 # `bslam health` exits 0 when the service in this container answers a zenoh query on its state key.
 # Docker runs the first check one interval after the start, so "healthy" comes ~10 s at the earliest.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=30s --retries=3 CMD ["bslam", "health"]
-ENTRYPOINT ["bslam", "run"]
+ENTRYPOINT ["bslam", "run", "--resume"]
 COPY --from=build /opt/venv /opt/venv

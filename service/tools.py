@@ -154,8 +154,13 @@ def replay(path: str, cfg, out: str | None) -> dict:
     return {"inputs": n, "state": final_state, "map": final_map, "rejected": dict(engine.rejected)}
 
 
+#: Statuses a health probe reports as unhealthy: the estimate is broken, or no longer current.
+UNHEALTHY = ("fault", "stale")
+
+
 def health(keys: Keys, zenoh_cfg: dict, timeout: float) -> int:
-    """Exit 0 if the service answers a query for its state."""
+    """Exit 0 if the service answers a query for its state and that state is neither broken
+    (``fault``) nor frozen (``stale``); 1 otherwise, with the reason and the flags."""
     try:
         session = open_session(zenoh_cfg)
     except RuntimeError as e:
@@ -165,7 +170,11 @@ def health(keys: Keys, zenoh_cfg: dict, timeout: float) -> int:
         for reply in session.get(keys.state, timeout=timeout):
             if reply.ok is not None:
                 msg = protocol.unpack(reply.ok.payload.to_bytes())
-                print(f"ok: {msg.get('status')} t={msg.get('t')}")
+                status, flags = msg.get("status"), ",".join(msg.get("flags") or []) or "-"
+                if status in UNHEALTHY:
+                    print(f"unhealthy: {status} t={msg.get('t')} age={msg.get('age')} flags={flags}", file=sys.stderr)
+                    return 1
+                print(f"ok: {status} t={msg.get('t')} flags={flags}")
                 return 0
         print("no answer from the service", file=sys.stderr)
         return 1

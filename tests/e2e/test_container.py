@@ -60,12 +60,19 @@ def test_the_image_serves_the_estimator(image):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     name = f"bslam-test-{port}"
-    docker("run", "-d", "--rm", "--name", name, "--network", "host",
+    volume = f"bslam-test-state-{port}"
+    env = {e.partition("=")[0]: e.partition("=")[2] for e in
+           docker("image", "inspect", "-f", "{{range .Config.Env}}{{println .}}{{end}}", image).stdout.split()}
+    assert env["BSLAM_LISTEN"] == "tcp/127.0.0.1:7447", "by default the service listens on loopback only"
+    # Read-only root filesystem: the checkpoint volume is the only place it writes.
+    docker("run", "-d", "--rm", "--name", name, "--network", "host", "--read-only",
+           "-v", f"{volume}:/var/lib/bslam", "-e", "BSLAM_CHECKPOINT_INTERVAL=1.0",
            "-e", f"BSLAM_LISTEN={endpoint}", "-e", "BSLAM_LOOP_LATENCY=1.0",
            "--health-interval", "2s", image)
     try:
         user = docker("exec", name, "id", "-u").stdout.strip()
         assert user != "0", "the service must not run as root"
+        assert docker("exec", name, "touch", "/home/bslam/x", check=False).returncode != 0  # read-only
         assert wait_health(name) == "healthy"
         session = open_session(client_config([endpoint]))
         keys = protocol.Keys()
@@ -86,7 +93,23 @@ def test_the_image_serves_the_estimator(image):
         for s in subs:
             s.undeclare()
         session.close()
-        # SIGTERM from `docker stop`: the service shuts down cleanly as PID 1.
+        # SIGTERM from `docker stop`: the service shuts down cleanly as PID 1, and its last
+        # checkpoint (the map) is on the volume for the next start (`--resume` is the default).
+        docker("stop", "-t", "10", name)
+        n_map = len(maps[-1]["landmarks"])
+        docker("run", "-d", "--rm", "--name", name, "--network", "host", "--read-only",
+               "-v", f"{volume}:/var/lib/bslam", "-e", f"BSLAM_LISTEN={endpoint}", image)
+        session = open_session(client_config([endpoint]))
+        try:
+            restored = []
+            deadline = time.monotonic() + 60
+            while not restored and time.monotonic() < deadline:
+                restored = [protocol.unpack(r.ok.payload.to_bytes()) for r in session.get(keys.map, timeout=2.0) if r.ok is not None]
+                time.sleep(0.5)
+            assert restored and len(restored[0]["landmarks"]) >= n_map - 1, "the map was not restored"
+        finally:
+            session.close()
         docker("stop", "-t", "10", name)
     finally:
         docker("rm", "-f", name, check=False)
+        docker("volume", "rm", "-f", volume, check=False)

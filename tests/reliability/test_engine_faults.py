@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from service import protocol
+from service.estimator.angles import wrap
 from service.estimator.state import StateError
 from tests.reliability.streams import engine, error_at, feed, honest_run, records
 
@@ -241,3 +242,23 @@ def test_a_lost_vehicle_is_detected_by_its_innovations_and_recovered(run):
     late = after(states, 45.0)
     assert all(m["status"] == "tracking" for m in late)
     assert error_at(run, states[-1]) < 3.0
+
+
+def test_ids_on_parallel_rays_cannot_hold_the_whole_clone_budget(run, clean):
+    """96 fresh ids, each seen in every frame at a fixed bearing (points at infinity: never
+    admissible), beside the honest bearings."""
+    recs = []
+    for w, kind, payload in records(run):
+        if kind == "bearings":
+            d = protocol.unpack(payload)
+            psi = run.truth_at(d["t"])[0]  # rays fixed in the world: no parallax, ever
+            d["obs"] = d["obs"] + [[100000 + k, wrap(-0.5 + k / 96.0 - psi - d["pan"])] for k in range(96)]
+            payload = protocol.pack(d)
+        recs.append((w, kind, payload))
+    eng = engine()
+    feed(eng, recs)
+    n_clean = len(clean[0].filt.landmarks)
+    n_real = sum(1 for i in eng.filt.landmarks if i < 100000)
+    assert n_real >= 0.8 * n_clean, (n_real, n_clean)
+    assert eng.filt.initializer.counters["budget_shared"] > 0
+    assert not any(i >= 100000 for i in eng.filt.landmarks)

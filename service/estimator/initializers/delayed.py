@@ -68,6 +68,9 @@ class DelayedParams:
     lost_timeout: float = 6.0
     #: s. A candidate older than this is decided now.
     max_wait: float = 30.0
+    #: Sightings after which a candidate with no admissible pair may be evicted to make room
+    #: when the clone budget is full.
+    hopeless_after: int = 20
 
     def __post_init__(self) -> None:
         require_positive_fields(self)
@@ -214,8 +217,31 @@ class DelayedInitializer(Initializer):
         return out
 
     # --- internals ---------------------------------------------------------------------------
+    def _make_room(self, filt, holding: int) -> bool:
+        """The clone budget is shared fairly: when it is full, the candidate that holds the
+        most clones (more than ``holding + 1``, and more than two) gives up its least useful
+        sighting. Without this, a few ids seen on parallel rays (a hostile or a distant
+        source) hold the whole budget and no other landmark can start."""
+        if self._n_clones < self.max_clones:
+            return True
+        greedy = max(self.candidates.values(), key=lambda c: len(c.stored), default=None)
+        if greedy is not None and len(greedy.stored) > max(2, holding + 1):
+            self._thin(filt, greedy)
+            self.counters["budget_shared"] += 1
+            return True
+        # Then a hopeless candidate: seen many times, never an admissible pair (a ray that
+        # does not turn: a point at infinity, or a hostile id). The most-seen one goes.
+        hopeless = sorted((c for c in self.candidates.values() if c.seen >= self.params.hopeless_after),
+                          key=lambda c: -c.seen)
+        for cand in hopeless[:4]:
+            if not self._admissible_stored_pairs(filt, cand):
+                self._discard(filt, cand)
+                self.counters["evicted_hopeless"] += 1
+                return True
+        return False
+
     def _start(self, filt, lid, current: Sighting) -> MeasurementStatus:
-        if self._n_clones >= self.max_clones:
+        if not self._make_room(filt, 0):
             self.counters["clone_budget_full"] += 1
             return _status(current.t, lid, "clone_budget_full")
         cand = Candidate(lid, current.t, current.t, seen=1)
@@ -250,13 +276,13 @@ class DelayedInitializer(Initializer):
     def _maybe_store(self, filt, cand: Candidate, current: Sighting) -> None:
         if not self.stores_sightings or self._full(cand):
             return
-        if self._n_clones >= self.max_clones:
-            self.counters["clone_budget_full"] += 1
-            return
         x = filt.state.x
         last = cand.stored[-1]
         turned = wrap(_ray(x, POSE, current) - _ray(x, filt.state.block(last.clone).indices, last))
         if abs(turned) >= self.params.min_store_parallax:
+            if not self._make_room(filt, len(cand.stored)):
+                self.counters["clone_budget_full"] += 1
+                return
             self._store(filt, cand, current)
 
     def _pose_idx(self, filt, s: Sighting):
