@@ -302,14 +302,23 @@ class Checkpoint:
             raise CheckpointError(f"state: {type(e).__name__}: {e}") from None
 
 
+#: The sections of the stored configuration a restore uses: the filter was built with them. The
+#: others (zenoh, loop, health, ...) are kept for the record only; the running configuration's
+#: apply, so a checkpoint survives an upgrade that changes them.
+FILTER_SECTIONS = ("filter", "initializer")
+
+
 def _config(raw):
     from .config import ConfigError, ServiceConfig, defaults, merge
 
     if not isinstance(raw, dict):
         _fail("config: expected a map")
+    missing = [s for s in FILTER_SECTIONS if s not in raw]
+    if missing:
+        _fail(f"config: missing section {', '.join(missing)}")
     cfg = defaults()
     try:
-        merge(cfg, raw, "checkpoint")
+        merge(cfg, {s: raw[s] for s in FILTER_SECTIONS}, "checkpoint")
         return ServiceConfig.from_dict(cfg)
     except ConfigError as e:
         raise CheckpointError(f"config: {e}") from None
@@ -430,8 +439,9 @@ def _build(body: dict, cfg):
             if not cand.stored:
                 _fail(f"{name}: a candidate without a stored sighting")
             candidates[lid] = cand
-        if used != clones:
-            _fail(f"state.blocks: clones {sorted(k[1] for k in clones - used)} belong to no candidate")
+        # A clone no sighting refers to can never be read again by the initializer (a leak):
+        # marginalized out below (exact: dropping states of a Gaussian), not a refusal.
+        orphans = [k for k in blocks if k in clones - used]
         ini.candidates = candidates
         ini._clone_ids = itertools.count(next_clone)
         ini._n_clones = n_clones
@@ -458,6 +468,8 @@ def _build(body: dict, cfg):
         ini.features = features
     else:  # pragma: no cover - make_initializer makes only these
         _fail(f"initializer {ini.name}: no checkpoint support")
+    if not isinstance(ini, DelayedInitializer):
+        orphans = []
     lm_blocks = {k for k in blocks if k[0] == "lm"}
     if lm_blocks != set(landmarks.values()):
         _fail("state.blocks: landmark blocks and the landmark list disagree")
@@ -477,6 +489,11 @@ def _build(body: dict, cfg):
     filt._prior_xv = prior
     from .estimator.state import StateError
 
+    for key in orphans:
+        st.remove(key)
+        ini._n_clones -= 1
+    if orphans:
+        filt.counters["checkpoint_orphan_clones_dropped"] += len(orphans)
     try:
         st.check_health()
     except StateError as e:

@@ -240,8 +240,7 @@ class Engine:
                     len(filt.landmarks), filt.initializer.candidate_count())
 
     def _resumed(self, sigma_before: float) -> None:
-        bound = getattr(self, "_relocalized_bound", None)
-        self._reloc_sigma = bound(sigma_before) if bound else max(1.5 * sigma_before, 0.5)
+        self._reloc_sigma = self._relocalized_bound(sigma_before if math.isfinite(sigma_before) else 0.0)
         self._resets_seen = self.health.counts.get("filter_reset", 0)
         self.recoveries["resume"] += 1
 

@@ -188,10 +188,9 @@ class FusionBuffer:
         gap = s.t - t_ck if s.t > t_ck else self.gap_model.unknown_gap
         Pvv, xv = filt.state.P_vehicle, filt.state.x
         before = math.sqrt(max(Pvv[3, 3], Pvv[4, 4], 0.0))
-        sig = self.gap_model.sigmas(gap, math.sqrt(max(Pvv[1, 1], Pvv[2, 2], 0.0)))
-        speed = math.hypot(xv[1], xv[2])  # the mean stays put while the vehicle moved
-        if math.isfinite(speed):
-            sig[3:] = np.minimum(sig[3:] + speed * gap, self.gap_model.max_speed * gap)
+        speed = math.hypot(xv[1], xv[2])  # the mean stays put while the vehicle moved on
+        sig = self.gap_model.sigmas(gap, math.sqrt(max(Pvv[1, 1], Pvv[2, 2], 0.0)),
+                                    speed if math.isfinite(speed) else 0.0)
         filt.reanchor(s.t, sig)
         self.rejected["imu_resumed"] += 1
         self.health.event(Flag.FILTER_RESET, s.t)
