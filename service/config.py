@@ -64,7 +64,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "camera_timeout": (2.0, "s", "no frame accepted this long, once frames came: flag camera_stale"),
         "hold": (5.0, "s", "an event flag stays raised this long (data time)"),
         "rejoin_after": (10, "", "consecutive IMU samples on a new clock before the filter re-anchors to it"),
-        "min_frame_interval": (0.01, "s", "a frame this close to an accepted one is a duplicate (rejected)"),
+        "min_frame_interval": (0.02, "s", "a frame this close to an accepted one is a duplicate or a flood (rejected): cameras here run at 5-20 Hz"),
         "gap_yaw_rate": (0.1, "rad/s", "unknown yaw rate assumed during an IMU outage (1 sigma)"),
         "gap_accel": (0.5, "m/s^2", "unknown acceleration assumed during an IMU outage (1 sigma)"),
         "gap_max_speed": (10.0, "m/s", "cap on the velocity sigma grown by an outage"),
@@ -72,7 +72,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "snapshot_interval": (5.0, "s", "a known-good copy of the filter is kept this often (data time) for repairs"),
         "relocalized_sigma": (2.0, "m", "after a reset, relocalized once the position sigma is under this (or back near its value before)"),
         "divergence_recovery_interval": (30.0, "s", "at most one divergence recovery this often (data time)"),
-        "divergence_recovery_gap": (2.0, "s", "a divergence grows the vehicle covariance as an outage this long would"),
+        "divergence_sigmas": ([0.5, 0.02, 0.02, 1.0, 1.0], "rad, m/s, m/s, m, m", "a divergence grows the vehicle's [psi, vx, vy, x, y] by these standard deviations (heading above all: velocity grown too would absorb the heading's innovations)"),
     },
     "imu": {
         "source": ("zenoh", "", "zenoh (samples on <prefix>/<vehicle>/imu), sim (in-process simulator) or mavlink"),
@@ -235,7 +235,10 @@ class ServiceConfig:
             raise ConfigError(str(e)) from None
         h = cfg["health"]
         for k, v in h.items():
-            if not v > 0:
+            if isinstance(v, list):
+                if len(v) != 5 or not all(isinstance(a, (int, float)) and math.isfinite(a) and a >= 0 for a in v):
+                    raise ConfigError(f"health.{k}: expected 5 finite values >= 0, got {v}")
+            elif not v > 0:
                 raise ConfigError(f"health.{k}: must be > 0, got {v}")
         if cfg["imu"]["source"] not in ("zenoh", "sim", "mavlink"):
             raise ConfigError(f"imu.source: must be zenoh, sim or mavlink, got {cfg['imu']['source']!r}")

@@ -57,7 +57,7 @@ class Engine:
                                    h["rejoin_after"], h["min_frame_interval"], self.health)
         self.monitor = InnovationMonitor()
         self.snapshot_interval = h["snapshot_interval"]
-        self.recovery_gap = h["divergence_recovery_gap"]
+        self.recovery_sigmas = np.array(h["divergence_sigmas"], dtype=float)
         self.relocalized_sigma = h["relocalized_sigma"]
         self.recovery_interval = h["divergence_recovery_interval"]
         self._last_recovery_t: float | None = None
@@ -130,7 +130,7 @@ class Engine:
             failing, due = self.monitor.add_frame([not st.fused for st in mapped], self._coherent(mapped))
             self.health.set(Flag.INNOVATION_FAILURES, failing)
             if due and self._may_recover():
-                self._recover("divergence", self.gap_model.sigmas(self.recovery_gap))
+                self._recover("divergence", self.recovery_sigmas)
             elif due:
                 self.recoveries["divergence_withheld"] += 1
         self._results += results

@@ -51,7 +51,7 @@ class GapModel:
 class FusionBuffer:
     def __init__(self, filt: EkfSlam, latency: float = 0.15, max_future: float = 2.0,
                  gap_model: GapModel | None = None, rejoin_after: int = 10,
-                 min_frame_interval: float = 0.01, health: Health | None = None):
+                 min_frame_interval: float = 0.02, health: Health | None = None):
         if not (latency >= 0.0 and max_future > 0.0 and rejoin_after >= 1 and min_frame_interval >= 0.0):
             raise ValueError("latency must be >= 0, max_future > 0, rejoin_after >= 1, min_frame_interval >= 0")
         self.filt = filt

@@ -262,3 +262,8 @@ def test_ids_on_parallel_rays_cannot_hold_the_whole_clone_budget(run, clean):
     assert n_real >= 0.8 * n_clean, (n_real, n_clean)
     assert eng.filt.initializer.counters["budget_shared"] > 0
     assert not any(i >= 100000 for i in eng.filt.landmarks)
+    # No clone leaks out of the budget's bookkeeping: every clone in the state has its owner.
+    ini = eng.filt.initializer
+    clones = [k for k in eng.filt.state.keys() if k[0] == "clone"]
+    owned = [s.clone for c in ini.candidates.values() for s in c.stored]
+    assert sorted(clones) == sorted(owned) and ini._n_clones == len(clones)

@@ -217,21 +217,22 @@ class DelayedInitializer(Initializer):
         return out
 
     # --- internals ---------------------------------------------------------------------------
-    def _make_room(self, filt, holding: int) -> bool:
+    def _make_room(self, filt, holding: int, asking: Candidate | None = None) -> bool:
         """The clone budget is shared fairly: when it is full, the candidate that holds the
         most clones (more than ``holding + 1``, and more than two) gives up its least useful
         sighting. Without this, a few ids seen on parallel rays (a hostile or a distant
         source) hold the whole budget and no other landmark can start."""
         if self._n_clones < self.max_clones:
             return True
-        greedy = max(self.candidates.values(), key=lambda c: len(c.stored), default=None)
+        others = [c for c in self.candidates.values() if c is not asking]
+        greedy = max(others, key=lambda c: len(c.stored), default=None)
         if greedy is not None and len(greedy.stored) > max(2, holding + 1):
             self._thin(filt, greedy)
             self.counters["budget_shared"] += 1
             return True
         # Then a hopeless candidate: seen many times, never an admissible pair (a ray that
         # does not turn: a point at infinity, or a hostile id). The most-seen one goes.
-        hopeless = sorted((c for c in self.candidates.values() if c.seen >= self.params.hopeless_after),
+        hopeless = sorted((c for c in others if c.seen >= self.params.hopeless_after),
                           key=lambda c: -c.seen)
         for cand in hopeless[:4]:
             if not self._admissible_stored_pairs(filt, cand):
@@ -280,7 +281,7 @@ class DelayedInitializer(Initializer):
         last = cand.stored[-1]
         turned = wrap(_ray(x, POSE, current) - _ray(x, filt.state.block(last.clone).indices, last))
         if abs(turned) >= self.params.min_store_parallax:
-            if not self._make_room(filt, len(cand.stored)):
+            if not self._make_room(filt, len(cand.stored), asking=cand):
                 self.counters["clone_budget_full"] += 1
                 return
             self._store(filt, cand, current)
