@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: setup test demo results bench clean
+.PHONY: setup test demo results bench clean fuzz
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,11 @@ demo: $(STAMP)
 # The committed Monte Carlo results (docs/results.md): 50 runs per scenario, 20-35 min on 2 cores.
 results: $(STAMP)
 	$(BIN)/bslam eval --runs 50 --scenarios webmap,densemap --out docs
+
+# Fuzz every decoder and the engine (docs/fuzz-results.md): 1e6 wire-decoder cases, 1e6 engine
+# records, MAVLink, configuration, recordings, checkpoints, and atheris when it is installed.
+fuzz: $(STAMP)
+	$(BIN)/python bench/fuzz.py --wire 1000000 --engine 1000000 --atheris 1000000 --jobs 2 --md docs/fuzz-results.md --json out/fuzz/fuzz-results.json
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
