@@ -433,8 +433,8 @@ def _build(body: dict, cfg):
                     _fail(f"{name}.stored[{j}]: clone {clone} is not a clone block of its own in the state")
                 used.add(clone)
                 sigma = _float(sg[3], name)
-                if sigma <= 0:
-                    _fail(f"{name}.stored[{j}]: sigma must be > 0")
+                if not 0.0 < sigma <= math.pi:  # a bearing's sigma: beyond pi it means nothing
+                    _fail(f"{name}.stored[{j}]: sigma must be in (0, pi], got {sigma}")
                 cand.stored.append(Sighting(_float(sg[0], name), _float(sg[1], name), _float(sg[2], name), sigma, clone))
             if not cand.stored:
                 _fail(f"{name}: a candidate without a stored sighting")

@@ -179,6 +179,10 @@ def load(path: str | None = None, env: dict | None = None, overrides: dict | Non
             data = tomllib.loads(Path(path).read_text())
         except FileNotFoundError:
             raise ConfigError(f"config file {path}: not found") from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"config file {path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+        except OSError as e:
+            raise ConfigError(f"config file {path}: {e.strerror or e}") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"config file {path}: {e}") from None
         merge(cfg, data, path)
@@ -220,6 +224,8 @@ class ServiceConfig:
         for k in ("rate_hz", "map_rate_hz", "diagnostics_rate_hz"):
             if not 0.1 <= lp[k] <= 1000:
                 raise ConfigError(f"loop.{k}: must be in [0.1, 1000] Hz, got {lp[k]}")
+        if not 0.05 <= lp["max_future"] <= 3600:
+            raise ConfigError(f"loop.max_future: must be in [0.05, 3600] s, got {lp['max_future']}")
         if lp["latency"] < 0 or lp["latency"] > 5:
             raise ConfigError(f"loop.latency: must be in [0, 5] s, got {lp['latency']}")
         if not 0.05 <= lp["tick_budget"] <= 0.95:

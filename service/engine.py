@@ -81,6 +81,9 @@ class Engine:
     def ingest(self, kind: str, payload: bytes, wall: float | None = None) -> None:
         """One raw record. ``wall``: its arrival on the service's monotonic clock (for the
         staleness flags only; a replay passes None and computes the same numbers)."""
+        if not isinstance(kind, str):
+            self._reject("unknown_kind", f"record kind of type {type(kind).__name__}")
+            return
         self.received[kind] += 1
         try:
             decode = DECODERS[kind]

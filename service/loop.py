@@ -159,15 +159,26 @@ class Service:
             t, xv, P = eng.last_output  # the estimate just published, not predicted again
             if t is not None:
                 self.imu.set_estimate(t, xv, P)
+        # Each output on its own: one that fails is counted and skipped to its next time, and
+        # never holds back the others (a failing map once stopped diagnostics and checkpoints).
         if now >= self._next_map:
-            self._publish("map", eng.map_message())
             self._next_map = now + 1.0 / self.cfg.section("loop")["map_rate_hz"]
+            self._guarded("map", lambda: self._publish("map", eng.map_message()))
         if now >= self._next_diag:
-            self._publish("diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats(), now))
             self._next_diag = now + 1.0 / self.cfg.section("loop")["diagnostics_rate_hz"]
-        self._answer_queries()
+            self._guarded("diagnostics", lambda: self._publish(
+                "diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats(), now)))
+        self._guarded("queries", self._answer_queries)
         if self.checkpointer is not None:
-            self.checkpointer.maybe_write(now, eng)
+            self._guarded("checkpoint", lambda: self.checkpointer.maybe_write(now, eng))
+
+    def _guarded(self, what: str, fn) -> None:
+        try:
+            fn()
+        except Exception as e:
+            self.tick_faults += 1
+            self.engine.health.event(Flag.TICK_FAULT, self.engine.filt.t)
+            self._tick_log.warn(f"tick_fault_{what}", f"{what}: {type(e).__name__}: {e}")
 
     def loop_stats(self) -> dict:
         elapsed = max(time.monotonic() - self._t_start, 1e-9)

@@ -116,7 +116,10 @@ def _field(d: dict, name: str, what: str, optional: bool = False):
 def _number(value, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ProtocolError("bad_type", f"{name}: expected a number, got {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:
+        raise ProtocolError("non_finite", f"{name}: {value} is beyond the range of a float") from None
     if not math.isfinite(v):
         raise ProtocolError("non_finite", f"{name}: must be finite, got {v}")
     return v
@@ -172,7 +175,7 @@ def decode_bearings(payload: bytes) -> BearingFrame:
         if isinstance(pair[1], float) and not math.isfinite(pair[1]):
             raise ProtocolError("non_finite", f"bearings.obs[{i}]: bearing must be finite")
     try:
-        return BearingFrame(t, pan, tuple((p[0], float(p[1])) for p in obs), sigma)
+        return BearingFrame(t, pan, tuple((p[0], _number(p[1], f"bearings.obs[{i}]")) for i, p in enumerate(obs)), sigma)
     except SampleError as e:
         raise ProtocolError("bad_value", str(e)) from None
 

@@ -40,7 +40,8 @@ def read(path: str | Path) -> tuple[dict, Iterator[tuple[str, bytes]]]:
     def records():
         try:
             for item in unpacker:
-                if not (isinstance(item, list) and len(item) == 2 and isinstance(item[1], bytes)):
+                if not (isinstance(item, list) and len(item) == 2 and isinstance(item[0], str)
+                        and isinstance(item[1], bytes)):
                     raise ValueError(f"{path}: malformed record")
                 yield item[0], item[1]
         finally:

@@ -60,6 +60,8 @@ class FilterConfig:
         positive("sigma_bearing", [self.sigma_bearing])
         positive("gate", [self.gate])
         positive("max_dt", [self.max_dt])
+        if not 1e-4 <= self.max_dt <= 10.0:
+            raise ValueError(f"max_dt: must be in [1e-4, 10] s, got {self.max_dt}")
         positive("P0_sigma", self.P0_sigma)
         if len(self.imu_density) != 3 or len(self.x0) != 5 or len(self.P0_sigma) != 5:
             raise ValueError("imu_density needs 3 values, x0 and P0_sigma 5")

@@ -1,6 +1,5 @@
-"""What the fuzzing found (docs/fuzz-results.md), one minimal reproducer each, marked
-xfail(strict=True) until the service code is fixed: a fix turns the xfail into a failure, so
-remove the mark with it."""
+"""What the fuzzing found (docs/fuzz-results.md), one minimal reproducer each. Each failed
+before its fix (they were strict xfails) and now guards against the bug coming back."""
 import math
 from unittest import mock
 
@@ -13,9 +12,6 @@ from service.tools import replay
 from . import honest
 
 
-@pytest.mark.xfail(strict=True, raises=UnicodeDecodeError,
-                   reason="config.load reads the file with Path.read_text(): a file that is not UTF-8 "
-                          "raises UnicodeDecodeError, not ConfigError")
 def test_config_file_not_utf8_is_a_config_error(tmp_path):
     path = tmp_path / "bad.toml"
     path.write_bytes(b"[loop]\nrate_hz = 100.0 # \xef\n")
@@ -23,9 +19,6 @@ def test_config_file_not_utf8_is_a_config_error(tmp_path):
         config.load(str(path), env={})
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError,
-                   reason="recording.read yields a record's kind unchecked; Engine.ingest counts it in a "
-                          "Counter (received[kind]), so a map or list kind raises TypeError out of bslam replay")
 def test_replay_of_a_record_whose_kind_is_not_text(tmp_path):
     path = tmp_path / "r.bslam"
     path.write_bytes(msgpack.packb({"format": recording.FORMAT, "version": 1})
@@ -39,10 +32,6 @@ def test_replay_of_a_record_whose_kind_is_not_text(tmp_path):
 checkpoint = pytest.importorskip("service.checkpoint")
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError,
-                   reason="checkpoint.read accepts a stored sighting's sigma of any finite size (only > 0 is "
-                          "checked); 1e200 squared overflows in DelayedInitializer._pair, out of "
-                          "Engine.map_message (filter.pending)")
 def test_checkpoint_with_a_huge_sighting_sigma(tmp_path):
     eng = honest.engine()
     recs = honest.records()
@@ -65,10 +54,6 @@ def test_checkpoint_with_a_huge_sighting_sigma(tmp_path):
     resumed.map_message()
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError,
-                   reason="protocol._number and decode_bearings call float() on an int: one beyond "
-                          "~1.8e308 raises OverflowError. Not reachable from the wire (msgpack ints are "
-                          "below 2**64), only if the decoders are given other unpacked values")
 @pytest.mark.parametrize("obj, decode", [
     ({"t": 2**1024, "wz": 0, "fx": 0, "fy": 0}, protocol.decode_imu),
     ({"t": 1.0, "pan": 0.0, "obs": [[1, 2**1024]]}, protocol.decode_bearings),
@@ -82,11 +67,6 @@ def test_decoders_on_ints_beyond_float_range(obj, decode):
 DATA = __import__("pathlib").Path(__file__).parent / "data"
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="Engine.map_message -> filter.pending -> ConstrainedInitializer.choose: "
-                          "math.sqrt(best.score) with a negative score ('math domain error') after hostile frames "
-                          "(sigma 1.7e-5, bearings at +-pi, new ids) and IMU at the limits; ingest itself is "
-                          "guarded, the map output is not (the live loop's tick then faults on every map tick)")
 def test_map_message_after_the_fuzzed_session():
     _, records = recording.read(DATA / "map-message-sqrt-domain.bslam")  # 196 records, minimized
     eng = honest.engine()
@@ -95,10 +75,6 @@ def test_map_message_after_the_fuzzed_session():
         eng.map_message()
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="config.load accepts loop.max_future = 0 (only the type is checked), then "
-                          "Engine() raises ValueError from FusionBuffer: a configuration error at start "
-                          "that is not a ConfigError naming the key")
 def test_config_max_future_zero(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text("[loop]\nmax_future = -0\n")
@@ -111,10 +87,6 @@ def test_config_max_future_zero(tmp_path):
     Engine(cfg, log_interval=math.inf)
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError,
-                   reason="config.load accepts filter.max_dt = 5e-324 (only > 0 is checked); then "
-                          "FusionBuffer.output computes math.ceil(dt / max_dt) = ceil(inf): "
-                          "OverflowError out of Engine.state_message")
 def test_config_tiny_max_dt(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text("[filter]\nmax_dt = 5e-324\n")

@@ -142,8 +142,10 @@ class DelayedInitializer(Initializer):
         """The constraint on a pair: parallax, its significance, and ranges."""
         p = self.params
         a = abs(pair.ix.parallax)
+        score = pair.score
         return (
-            p.alpha_min <= a <= math.pi - p.alpha_min
+            math.isfinite(score) and score > 0.0  # a numerically broken pair is no candidate
+            and p.alpha_min <= a <= math.pi - p.alpha_min
             and a > p.kappa * pair.sigma_alpha
             and p.r_min <= pair.ix.r1 <= p.r_max
             and p.r_min <= pair.ix.r2 <= p.r_max
