@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: setup test demo results bench clean fuzz
+.PHONY: setup test demo results bench clean fuzz soak
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -29,7 +29,15 @@ results: $(STAMP)
 # Fuzz every decoder and the engine (docs/fuzz-results.md): 1e6 wire-decoder cases, 1e6 engine
 # records, MAVLink, configuration, recordings, checkpoints, and atheris when it is installed.
 fuzz: $(STAMP)
+	$(BIN)/pip install --quiet 'atheris==2.3.0' || echo "atheris did not install: the seeded generator runs alone"
 	$(BIN)/python bench/fuzz.py --wire 1000000 --engine 1000000 --atheris 1000000 --jobs 2 --md docs/fuzz-results.md --json out/fuzz/fuzz-results.json
+
+# The long reliability soaks (docs/reliability.md): 100 kill -9 / --resume cycles of a real
+# service, then 30 s of flood on a service fed at 10x real time. ~5 minutes.
+soak: $(STAMP)
+	mkdir -p out/soak
+	$(BIN)/python bench/soak_checkpoint.py --cycles 100 --json docs/soak-checkpoint.json
+	$(BIN)/python bench/soak_load.py --seconds 30 --out docs/soak-load.json
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

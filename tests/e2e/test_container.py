@@ -97,6 +97,7 @@ def test_the_image_serves_the_estimator(image):
         # checkpoint (the map) is on the volume for the next start (`--resume` is the default).
         docker("stop", "-t", "10", name)
         n_map = len(maps[-1]["landmarks"])
+        name = f"{name}-resumed"  # the first one's --rm removal may still be under way
         docker("run", "-d", "--rm", "--name", name, "--network", "host", "--read-only",
                "-v", f"{volume}:/var/lib/bslam", "-e", f"BSLAM_LISTEN={endpoint}", image)
         session = open_session(client_config([endpoint]))

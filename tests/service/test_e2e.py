@@ -80,11 +80,11 @@ async def test_sim_service_subscriber_end_to_end(endpoint, tmp_path):
         pub_task = asyncio.create_task(pub.run_realtime(linger=5.0))  # lingers answering truth queries
         while not pub.finished:
             await asyncio.sleep(0.1)
-        await asyncio.sleep(0.5)
+        await asyncio.sleep(1.2)  # over health.imu_timeout since the last IMU sample
         # Queryables answer with the latest; the liveliness token is there while it runs.
         (state,) = await get(client, keys.state)
         (map_msg,) = await get(client, keys.map)
-        # The inputs stopped 0.5 s ago: the latest state says so rather than claim tracking.
+        # The inputs stopped over a second ago: the latest state says so rather than claim tracking.
         assert state["status"] == "stale" and "imu_stale" in state["flags"] and state["age"] > 0.4
         assert state["v"] == protocol.VERSION
         assert len(await alive(client, keys.alive)) == 1
@@ -213,9 +213,9 @@ async def test_garbage_on_the_wire_is_counted_and_the_service_lives_on(endpoint)
             client.put(keys.imu, g)
             client.put(keys.bearings, g)
         client.put(keys.bearings, protocol.pack({"t": 0.1, "pan": 0.0, "obs": [[1, "x"]]}))
-        await asyncio.sleep(0.5)
+        await asyncio.sleep(1.2)  # over health.imu_timeout (0.5 s) since the last IMU, with margin
         (state,) = await get(client, keys.state)
-        # No IMU for 0.5 s: stale, at the last good time (never "tracking", never frozen silently).
+        # No IMU for over 0.5 s: stale, at the last good time (never "tracking", never frozen silently).
         assert state["status"] == "stale" and state["t"] == pytest.approx(0.2)
         rejected = svc.engine.rejected
         # The oversized payload is dropped on arrival by the inbox, without being held; counted.
