@@ -1,7 +1,7 @@
 """2-D bearing-only pose graphs in g2o text format: parse, and solve by nonlinear least squares.
 
 This is the check of the batch solver on data nobody here generated (the Sapienza data set,
-initialization.md §6). Supported lines: ``VERTEX_SE2 id x y theta``, ``VERTEX_XY id x y``,
+docs/method.md#data-sets). Supported lines: ``VERTEX_SE2 id x y theta``, ``VERTEX_XY id x y``,
 ``EDGE_SE2 i j dx dy dtheta`` followed by the upper triangle of its 3x3 information,
 ``EDGE_BEARING_SE2_XY pose landmark bearing information``, ``FIX id [id ...]``; ``#`` comments.
 

@@ -1,4 +1,4 @@
-"""The batch optimum: nonlinear least squares over the whole trajectory and map (initialization.md §4).
+"""The batch optimum: nonlinear least squares over the whole trajectory and map (docs/method.md#batch-optimum).
 
 Variables: the vehicle state ``[psi, vx, vy, x, y]`` at ``t0`` and at every frame time (the
 keyframes), and every landmark seen from at least two keyframes. Factors: a prior on the ``t0``

@@ -1,4 +1,4 @@
-"""Two-ray intersection in the plane and its first-order Jacobians (initialization.md section 2).
+"""Two-ray intersection in the plane and its first-order Jacobians (docs/method.md#two-ray-geometry).
 
 A sighting is a camera position ``p`` and an absolute ray angle ``theta``. Two sightings meet at
 ``L = p1 + r1 u1 = p2 + r2 u2``. Jacobian names: ``L_p1 = dL/dp1``, ``L_th1 = dL/dtheta1``, ...

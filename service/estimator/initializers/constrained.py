@@ -1,4 +1,4 @@
-"""The paper's constrained initializer (reconstructed in initialization.md section 3).
+"""The paper's constrained initializer (reconstructed in docs/method.md#the-constrained-initializer).
 
 Among the admissible pairs (the parallax and range constraint of ``DelayedInitializer``), the
 one of least predicted uncertainty ``trace(Sigma)`` is selected. The landmark is initialized

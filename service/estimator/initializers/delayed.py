@@ -48,7 +48,7 @@ class DelayedParams:
     r_min: float = 0.5
     r_max: float = 80.0
     #: Constrained policy: initialize once sqrt(trace Sigma) of the best pair is below this
-    #: fraction of its range (initialization.md's 5%; a parallax of about 28 deg at 1 deg
+    #: fraction of its range (docs/method.md#when-to-initialize: 5%; a parallax of about 28 deg at 1 deg
     #: bearings). At 10% the Gaussian from the pair was measurably overconfident (pose ANEES
     #: about 4.1 against 3 on densemap); at 5% it is consistent (see docs/estimator.md).
     rel_sigma_max: float = 0.05
