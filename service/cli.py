@@ -119,7 +119,7 @@ def _default_connect() -> list[str]:
 def _tool_zenoh(args) -> dict:
     from .session import client_config
 
-    cfg = client_config(args.connect or _default_connect())
+    cfg = client_config(args.connect or _default_connect(), getattr(args, "zenoh_config", None))
     if getattr(args, "listen", None):
         cfg["listen"] = args.listen
     return cfg
@@ -140,6 +140,8 @@ def _add_tool_flags(p, listen=False):
         p.add_argument("--listen", action="append", metavar="ENDPOINT")
     p.add_argument("--vehicle", default=os.environ.get("BSLAM_VEHICLE", "v1"))
     p.add_argument("--prefix", default="bslam")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="zenoh JSON5 configuration with this tool's credentials (default $BSLAM_TOOL_ZENOH_CONFIG)")
 
 
 def main(argv: list[str] | None = None) -> int:
