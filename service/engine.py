@@ -14,7 +14,7 @@ import numpy as np
 
 from . import protocol
 from .config import ServiceConfig
-from .estimator import vehicle
+from .estimator import bearing, vehicle
 from .estimator.filter import EkfSlam
 from .fusion import FusionBuffer, GapModel
 from .health import Flag, Health, InnovationMonitor, names, status
@@ -161,26 +161,24 @@ class Engine:
         return max(2.0 * sigma_before + 0.5, self.relocalized_sigma)
 
     def _position_sigma(self) -> float:
-        P = self.filt.state.P_vehicle
-        return math.sqrt(max(P[3, 3], P[4, 4], 0.0))
+        return vehicle.position_sigma(self.filt.state.P_vehicle)
 
     def _coherent(self, mapped) -> bool | None:
         """Does one small pose error (heading, x, y) explain this frame's bearing innovations?
         Least squares on ``nu ~ Z_pose d``; coherent when the residual is at the noise level."""
         if len(mapped) < 5:
             return None
-        x = self.filt.state.x
+        pose = self.filt.state.x[list(vehicle.POSE)]
         rows, nu, var = [], [], []
         for st in mapped:
             key = self.filt.landmarks.get(st.source_id)
             if key is None or not (math.isfinite(st.innovation) and st.innovation_variance > 0):
                 continue
-            lx, ly = self.filt.state.mean(key)
-            dx, dy = lx - x[vehicle.X], ly - x[vehicle.Y]
-            r2 = dx * dx + dy * dy
-            if r2 <= 1e-9:
-                continue
-            rows.append((-1.0, dy / r2, -dx / r2))
+            try:  # the pan does not enter the Jacobian
+                _, Z_pose, _ = bearing.predict(pose, self.filt.state.mean(key), 0.0)
+            except ValueError:
+                continue  # the vehicle on the landmark
+            rows.append(Z_pose)
             nu.append(st.innovation)
             var.append(st.innovation_variance)
         if len(rows) < 5:

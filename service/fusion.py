@@ -47,6 +47,12 @@ class GapModel:
         s_p = min((speed + speed_sigma + 0.5 * self.accel * gap) * gap, self.max_speed * gap)
         return np.array([s_psi, s_v, s_v, s_p, s_p])
 
+    def for_vehicle(self, gap: float, xv, Pvv, mean_followed: bool = True) -> np.ndarray:
+        """The growth for this vehicle estimate; ``mean_followed``: the mean was carried
+        through the gap (else it stayed put while the vehicle moved at its speed)."""
+        speed = 0.0 if mean_followed else math.hypot(xv[vehicle.VX], xv[vehicle.VY])
+        return self.sigmas(gap, vehicle.speed_sigma(Pvv), speed if math.isfinite(speed) else 0.0)
+
 
 class FusionBuffer:
     def __init__(self, filt: EkfSlam, latency: float = 0.15, max_future: float = 2.0,
@@ -168,10 +174,8 @@ class FusionBuffer:
 
     def _reanchor_filter(self, t: float, gap: float, speed_unknown: bool = False) -> None:
         filt = self.filt
-        Pvv, xv = filt.state.P_vehicle, filt.state.x
-        speed_sigma = math.sqrt(max(Pvv[1, 1], Pvv[2, 2], 0.0))
-        speed = math.hypot(xv[1], xv[2]) if speed_unknown else 0.0
-        filt.reanchor(t, self.gap_model.sigmas(gap, speed_sigma, speed if math.isfinite(speed) else 0.0))
+        filt.reanchor(t, self.gap_model.for_vehicle(gap, filt.state.x, filt.state.P_vehicle,
+                                                    mean_followed=not speed_unknown))
         self.health.event(Flag.FILTER_RESET, t)
 
     # --- resume from a checkpoint (service/checkpoint.py) ------------------------------------
@@ -184,16 +188,11 @@ class FusionBuffer:
 
     def _resume_reanchor(self, s: ImuSample) -> None:
         (t_ck, callback), self._resume = self._resume, None
-        filt = self.filt
         gap = s.t - t_ck if s.t > t_ck else self.gap_model.unknown_gap
-        Pvv, xv = filt.state.P_vehicle, filt.state.x
-        before = math.sqrt(max(Pvv[3, 3], Pvv[4, 4], 0.0))
-        speed = math.hypot(xv[1], xv[2])  # the mean stays put while the vehicle moved on
-        sig = self.gap_model.sigmas(gap, math.sqrt(max(Pvv[1, 1], Pvv[2, 2], 0.0)),
-                                    speed if math.isfinite(speed) else 0.0)
-        filt.reanchor(s.t, sig)
+        before = vehicle.position_sigma(self.filt.state.P_vehicle)
+        # The mean stayed put while the vehicle moved on.
+        self._reanchor_filter(s.t, gap, speed_unknown=True)
         self.rejected["imu_resumed"] += 1
-        self.health.event(Flag.FILTER_RESET, s.t)
         if callback is not None:
             callback(before)
 
@@ -209,7 +208,7 @@ class FusionBuffer:
                 self.rejected["filter_TimeError"] += 1
                 self.last_error = str(e)
                 if self.filt.t is None or s.t > self.filt.t:
-                    self._reanchor_filter(s.t, s.t - (self.filt.t or s.t))
+                    self._reanchor_filter(s.t, 0.0 if self.filt.t is None else s.t - self.filt.t)
             except StateError as e:
                 # Rolled back by the filter: the state is the one before the sample or frame.
                 self.rejected["filter_StateError"] += 1
@@ -227,7 +226,7 @@ class FusionBuffer:
             self.rejected["imu_gap"] += 1
             t0 = filt.t
             steps = math.ceil(gap / max_dt)
-            speed_sigma = math.sqrt(max(filt.state.P_vehicle[1, 1], filt.state.P_vehicle[2, 2], 0.0))
+            speed_sigma = vehicle.speed_sigma(filt.state.P_vehicle)
             grown = np.zeros(vehicle.N_VEHICLE)
             for i in range(1, steps + 1):
                 # Grow step by step, so frames inside the gap see the uncertainty of their time.
@@ -270,8 +269,7 @@ class FusionBuffer:
                     xv_next, F_x, F_u = vehicle.propagate(xv_next, (s.wz, s.fx, s.fy), dt / steps)
                     P_next = F_x @ P_next @ F_x.T + F_u @ vehicle.input_noise(density, dt / steps) @ F_u.T
                 if dt > max_dt:
-                    speed_sigma = math.sqrt(max(P[1, 1], P[2, 2], 0.0))
-                    P_next = P_next + np.diag(np.square(self.gap_model.sigmas(dt, speed_sigma)))
+                    P_next = P_next + np.diag(np.square(self.gap_model.sigmas(dt, vehicle.speed_sigma(P))))
             except (ArithmeticError, ValueError):
                 break
             if not (np.all(np.isfinite(xv_next)) and np.all(np.isfinite(P_next))):

@@ -23,7 +23,7 @@ class Flag(enum.IntFlag):
     RELOCALIZING = 1 << 7  # vehicle position sigma above relocalized_sigma after a reset
     INPUT_REJECTED = 1 << 8  # inputs were rejected recently (see diagnostics.rejected)
     OVERLOAD = 1 << 9  # input records dropped for the inbox's bounds
-    CAMERA_CLOCK = 1 << 10  # frames keep failing the time checks: camera and IMU clocks disagree
+    # 1 << 10: unused (kept free so that the bits of the flags below stay as published)
     TICK_FAULT = 1 << 11  # an unexpected exception in the loop was caught and counted
     IMU_CLOCK_RATE = 1 << 12  # the IMU source's clock runs at another rate (SITL --speedup): unsupported
     IMU_LINK_DOWN = 1 << 13  # the IMU driver's link is down and reconnecting
@@ -89,8 +89,6 @@ class Health:
             return None
         return max(0.0, wall - self.last_imu_wall)
 
-    def clear_events(self) -> None:
-        self._events.clear()
 
 
 def status(word: int, started: bool, healthy: bool, mapped: bool) -> str:
@@ -106,7 +104,7 @@ def status(word: int, started: bool, healthy: bool, mapped: bool) -> str:
         return "relocalizing"
     if not mapped:
         return "dead_reckoning"
-    if word & (Flag.INNOVATION_FAILURES | Flag.CAMERA_STALE | Flag.CAMERA_CLOCK | Flag.CLOCK_JUMP
+    if word & (Flag.INNOVATION_FAILURES | Flag.CAMERA_STALE | Flag.CLOCK_JUMP
                | Flag.NUMERICAL_FAULT | Flag.FILTER_RESET | Flag.IMU_CLOCK_RATE | Flag.IMU_LINK_DOWN):
         return "degraded"
     return "tracking"

@@ -222,12 +222,7 @@ class Service:
                     self.deadline_misses += 1
                     next_tick = now
                 t0 = time.perf_counter()
-                try:
-                    self.tick(time.monotonic())
-                except Exception as e:  # one bad record or bug must never end the process
-                    self.tick_faults += 1
-                    self.engine.health.event(Flag.TICK_FAULT, self.engine.filt.t)
-                    self._tick_log.warn("tick_fault", f"{type(e).__name__}: {e}")
+                self._guarded("tick", lambda: self.tick(time.monotonic()))  # a bug never ends the process
                 dt = time.perf_counter() - t0
                 self.max_tick_s = max(self.max_tick_s, dt)
                 self.ticks += 1
@@ -240,14 +235,15 @@ class Service:
             if self.session is not None and hasattr(self, "pubs"):
                 # Fuse what waits behind the latency horizon: the last state is the best one,
                 # and it is what a replay of the recording ends with.
-                self.engine.finish()
-                self.engine.take_results()
-                now = time.monotonic()
-                self._publish("state", self.engine.state_message(now))
-                self._publish("map", self.engine.map_message())
-                self._publish("diagnostics", self.engine.diagnostics(self.loop_stats(), self.input_stats(), now))
+                eng, now = self.engine, time.monotonic()
+                self._guarded("finish", eng.finish)
+                eng.take_results()
+                self._guarded("state", lambda: self._publish("state", eng.state_message(now)))
+                self._guarded("map", lambda: self._publish("map", eng.map_message()))
+                self._guarded("diagnostics", lambda: self._publish(
+                    "diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats(), now)))
         finally:
-            if getattr(self, "checkpointer", None) is not None:  # the last one, after the final fuse
+            if self.checkpointer is not None:  # the last one, after the final fuse
                 try:
                     self.engine.finish()
                     self.checkpointer.close(self.engine)

@@ -70,3 +70,13 @@ def input_noise(noise_density: np.ndarray, dt: float) -> np.ndarray:
     frame between IMU samples) then adds the same first-order covariance as not splitting it.
     """
     return np.diag(np.square(noise_density) / dt)
+
+
+def speed_sigma(P_vv: np.ndarray) -> float:
+    """The larger standard deviation of the two velocity components."""
+    return math.sqrt(max(P_vv[VX, VX], P_vv[VY, VY], 0.0))
+
+
+def position_sigma(P_vv: np.ndarray) -> float:
+    """The larger standard deviation of the two position components."""
+    return math.sqrt(max(P_vv[X, X], P_vv[Y, Y], 0.0))
