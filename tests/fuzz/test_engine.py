@@ -6,7 +6,6 @@ import msgpack
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service import protocol
 
 from . import honest
 from .strategies import bearing_payloads, floats, imu_payloads

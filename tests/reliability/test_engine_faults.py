@@ -189,7 +189,7 @@ def test_a_frame_that_fails_midway_is_rolled_back_whole(run):
     real = filt.initializer.process
 
     def failing(f, t, pan, sigma, unmapped):
-        out = real(f, t, pan, sigma, unmapped)  # changes the state and the candidates...
+        real(f, t, pan, sigma, unmapped)  # changes the state and the candidates...
         raise ZeroDivisionError("injected")  # ...then fails
 
     filt.initializer.process = failing
@@ -267,3 +267,33 @@ def test_ids_on_parallel_rays_cannot_hold_the_whole_clone_budget(run, clean):
     clones = [k for k in eng.filt.state.keys() if k[0] == "clone"]
     owned = [s.clone for c in ini.candidates.values() for s in c.stored]
     assert sorted(clones) == sorted(owned) and ini._n_clones == len(clones)
+
+
+def test_an_unexpected_exception_inside_fusion_is_counted_and_the_engine_goes_on(run):
+    """A bug (injected: the fusion raises KeyError for one sample) never escapes ingest."""
+    eng = engine()
+    feed(eng, records(run, t_to=5.0))
+    real = eng.fusion.add
+    calls = {"n": 0}
+
+    def flaky(s):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise KeyError("injected")
+        return real(s)
+
+    eng.fusion.add = flaky
+    states = feed(eng, records(run, t_from=5.0, t_to=20.0))
+    assert eng.rejected["imu:internal_error"] == 1
+    assert "tick_fault" in states[0]["flags"]
+    assert states[-1]["status"] == "tracking"
+
+
+def test_a_camera_that_stops_is_flagged_stale_and_the_status_degraded(run):
+    """The frames stop for 4 s while the IMU goes on (wall clock = data time)."""
+    recs = [r for r in records(run, t_to=40.0) if not (r[1] == "bearings" and 20.0 <= r[0] < 24.0)]
+    eng = engine()
+    states = feed(eng, recs)
+    silent = [m for m in states if 22.5 <= m["wall"] < 24.0]
+    assert silent and all("camera_stale" in m["flags"] and m["status"] == "degraded" for m in silent)
+    assert all(m["status"] == "tracking" for m in after(states, 30.0))

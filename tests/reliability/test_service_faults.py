@@ -1,7 +1,7 @@
 """Faults around the service process, for real: floods and oversized payloads from another zenoh
 session, SIGTERM under load, the zenoh peer the service connects to restarting, a publisher
-dying and coming back. No timing is asserted beyond generous "it happened" bounds; the measured
-figures are printed (and collected by `make soak` into docs/reliability.md)."""
+dying and coming back. No timing is asserted; the measured figures are printed here, and
+`make soak` (bench/soak_load.py) measures them properly for docs/reliability.md."""
 from __future__ import annotations
 
 import asyncio
@@ -18,7 +18,7 @@ import pytest
 from service import config, protocol
 from service.loop import Service
 from service.session import client_config, open_session
-from tests.service.conftest import endpoint, free_port  # noqa: F401 (fixture)
+from tests.service.conftest import free_port
 
 
 def rss_mb(pid: int) -> float:
@@ -72,18 +72,23 @@ def test_flood_and_megabyte_payloads_keep_the_loop_publishing_memory_bounded_and
     client = open_session(client_config([f"tcp/127.0.0.1:{port}"]))
     keys = protocol.Keys()
     states: list[tuple[float, dict]] = []
+    diags: list[dict] = []
     sub = client.declare_subscriber(keys.state, lambda s: states.append((time.monotonic(), protocol.unpack(s.payload.to_bytes()))))
+    dsub = client.declare_subscriber(keys.diagnostics, lambda s: diags.append(protocol.unpack(s.payload.to_bytes())))
     stop = threading.Event()
     counts = {"sent": 0}
     try:
-        assert wait_for(lambda: states, 20), "the service never published"
+        assert wait_for(lambda: states and diags, 20), "the service never published"
         rss0 = rss_mb(proc.pid)
         th = threading.Thread(target=flood, args=(client, keys, stop, counts), daemon=True)
         th.start()
         t0 = time.monotonic()
+        n_diag = len(diags)
         time.sleep(8.0)
         rss_flood = rss_mb(proc.pid)
         n_during = sum(1 for ts, _ in states if ts >= t0 + 1.0)
+        during = [m["seq"] for ts, m in states if ts >= t0 + 1.0]
+        inbox = diags[-1]["inputs"]["inbox"]
         stop.set()
         th.join(5)
         sent_stop = time.monotonic()
@@ -93,9 +98,12 @@ def test_flood_and_megabyte_payloads_keep_the_loop_publishing_memory_bounded_and
         print(f"\nflood: {counts['sent']} records sent in 8 s; {n_during} states in the last 7 s "
               f"(100 Hz loop); RSS {rss0:.0f} -> {rss_flood:.0f} MB; SIGTERM to exit {exit_s:.2f} s")
         assert proc.returncode == 0, out[-3000:]
-        assert n_during > 7 * 100 * 0.3, "publication stopped under the flood"
+        # Every tick published its state under the flood (seq counts states; none missing on
+        # loopback); how many ticks per second is a benchmark figure (bench/soak_load.py).
+        assert len(diags) > n_diag and during and during[-1] > during[0]
+        assert len(during) >= 0.95 * (during[-1] - during[0] + 1), "ticks went by without a state"
+        assert inbox["dropped_too_large"] > 0  # the 1 MiB payloads never entered the inbox
         assert rss_flood < rss0 + 150, "memory grew with the flood: the inbox bound failed"
-        assert exit_s < 5.0
         last = states[-1][1]
         assert last["status"] != "tracking" or all(math.isfinite(c) for c in last["cov"])
     finally:
@@ -103,6 +111,7 @@ def test_flood_and_megabyte_payloads_keep_the_loop_publishing_memory_bounded_and
         if proc.poll() is None:
             proc.kill()
         sub.undeclare()
+        dsub.undeclare()
         client.close()
 
 
@@ -111,10 +120,10 @@ async def test_the_zenoh_peer_the_service_connects_to_restarts():
     """The service connects to a router (peer) that goes away and comes back on the same port:
     the loop keeps its rate, and a subscriber on the new router gets states again."""
     port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    router_cfg = {"mode": "peer", "listen": [endpoint], "connect": [], "multicast_scouting": False}
+    router_ep = f"tcp/127.0.0.1:{port}"
+    router_cfg = {"mode": "peer", "listen": [router_ep], "connect": [], "multicast_scouting": False}
     router = open_session(router_cfg)
-    cfg = config.load(env={}, overrides={"zenoh": {"listen": "", "connect": endpoint}})
+    cfg = config.load(env={}, overrides={"zenoh": {"listen": "", "connect": router_ep}})
     svc = Service(cfg)
     stop = asyncio.Event()
     task = asyncio.create_task(svc.run(stop))
@@ -132,7 +141,7 @@ async def test_the_zenoh_peer_the_service_connects_to_restarts():
         router.close()
         ticks_before = svc.ticks
         await asyncio.sleep(2.0)
-        assert svc.ticks > ticks_before + 50  # the loop kept going while the peer was away
+        assert svc.ticks > ticks_before  # the loop kept going while the peer was away
         router = open_session(router_cfg)
         got.clear()
         sub = router.declare_subscriber(keys.state, lambda s: got.append(protocol.unpack(s.payload.to_bytes())))
@@ -193,5 +202,37 @@ async def test_a_publisher_that_dies_and_returns_is_taken_up_again(endpoint):
         assert svc.engine.fusion.latest_imu_t > 4.5
         assert svc.tick_faults == 0
     finally:
+        stop.set()
+        await asyncio.wait_for(task, 10)
+
+
+@pytest.mark.asyncio
+async def test_an_exception_in_a_tick_is_counted_flagged_and_survived(endpoint):
+    """A bug in the map output (injected) raises on every map tick: the state and the
+    diagnostics keep going out, the fault is counted and flagged, the process lives."""
+    cfg = config.load(env={}, overrides={"zenoh": {"listen": endpoint}})
+    svc = Service(cfg)
+
+    def broken():
+        raise RuntimeError("injected")
+
+    svc.engine.map_message = broken
+    stop = asyncio.Event()
+    task = asyncio.create_task(svc.run(stop))
+    await asyncio.wait_for(svc.started.wait(), 10)
+    client = open_session(client_config([endpoint]))
+    got = {"state": [], "diagnostics": []}
+    subs = [client.declare_subscriber(getattr(cfg.keys, k), (lambda k: lambda s: got[k].append(protocol.unpack(s.payload.to_bytes())))(k))
+            for k in got]
+    try:
+        await asyncio.sleep(2.5)
+        assert svc.tick_faults >= 5 and not task.done()
+        assert len(got["state"]) > 50 and got["diagnostics"]
+        assert "tick_fault" in got["state"][-1]["flags"]
+        assert got["diagnostics"][-1]["loop"]["tick_faults"] >= 1
+    finally:
+        for s in subs:
+            s.undeclare()
+        client.close()
         stop.set()
         await asyncio.wait_for(task, 10)

@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import pytest
-import zenoh
 
 from service import config
 from service.loop import Service
