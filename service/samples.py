@@ -56,6 +56,8 @@ class BearingFrame:
     pan: float
     obs: tuple[tuple[int, float], ...]
     sigma: float | None = None
+    #: Optional ranges beside some of the bearings: ``(id, range m)`` pairs, ids among ``obs``.
+    ranges: tuple[tuple[int, float], ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "t", _finite("t", self.t))
@@ -90,6 +92,46 @@ class BearingFrame:
                 raise SampleError(f"obs[{i}].bearing: {zf} rad is outside [-pi, pi]")
             obs.append((int(lid), zf))
         object.__setattr__(self, "obs", tuple(obs))
+        object.__setattr__(self, "ranges", _ranges(self.ranges, seen))
+
+
+def _ranges(raw_ranges, ids: set[int]) -> tuple[tuple[int, float], ...]:
+    try:
+        raw = list(raw_ranges)
+    except TypeError:
+        raise SampleError("ranges: expected a list of [id, range] pairs") from None
+    out, seen = [], set()
+    for i, pair in enumerate(raw):
+        try:
+            lid, r = pair
+        except (TypeError, ValueError):
+            raise SampleError(f"ranges[{i}]: expected [id, range]") from None
+        if isinstance(lid, bool) or not isinstance(lid, int) or lid not in ids:
+            raise SampleError(f"ranges[{i}]: id {lid!r} has no bearing in this frame")
+        if lid in seen:
+            raise SampleError(f"ranges[{i}]: id {lid} appears twice in one frame")
+        seen.add(lid)
+        rf = _finite(f"ranges[{i}].range", r)
+        if not rf > 0.0:
+            raise SampleError(f"ranges[{i}].range: must be > 0, got {rf}")
+        out.append((int(lid), rf))
+    return tuple(out)
+
+
+@dataclass(frozen=True, slots=True)
+class OdometrySample:
+    """Wheel odometry (or a velocity command): forward speed and yaw rate in the body frame.
+
+    As an IMU sample, the values hold over the interval that ends at ``t``.
+    """
+
+    t: float  # s, estimator clock
+    v: float  # m/s, forward speed
+    w: float  # rad/s, yaw rate, counter-clockwise positive
+
+    def __post_init__(self) -> None:
+        for name in ("t", "v", "w"):
+            object.__setattr__(self, name, _finite(name, getattr(self, name)))
 
 
 @dataclass(frozen=True)

@@ -14,10 +14,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..samples import BearingFrame, ImuSample, SampleError
-from . import bearing
+from ..samples import BearingFrame, ImuSample, OdometrySample, SampleError
+from . import bearing, body_velocity, ranging
 from .angles import wrap
 from .initializers.base import InitRecord, Initializer, Pending
+from .odometry import OdometryPropagator
 from .propagator import Propagator
 from .state import State, StateError
 from .updater import MeasurementStatus, Row, fuse
@@ -49,6 +50,10 @@ class FilterConfig:
     #: vehicle at its prior), which keep the unobservable global heading unobservable;
     #: "standard": every Jacobian at the latest estimate, the textbook EKF.
     jacobians: str = "fej"
+    #: Odometry noise densities, when odometry is the motion input: forward speed (m/s/sqrt(Hz)),
+    #: yaw rate (rad/s/sqrt(Hz)) and the lateral slip of a non-slipping vehicle (m/s/sqrt(Hz)).
+    odometry_density: tuple[float, float, float] = (0.02, 0.02, 0.005)
+    sigma_range: float = 0.1  # m, used for a frame's ranges
 
     def validate(self) -> None:
         def positive(name, seq):
@@ -63,6 +68,10 @@ class FilterConfig:
         if not 1e-4 <= self.max_dt <= 10.0:
             raise ValueError(f"max_dt: must be in [1e-4, 10] s, got {self.max_dt}")
         positive("P0_sigma", self.P0_sigma)
+        positive("odometry_density", self.odometry_density)
+        positive("sigma_range", [self.sigma_range])
+        if len(self.odometry_density) != 3:
+            raise ValueError("odometry_density needs 3 values")
         if len(self.imu_density) != 3 or len(self.x0) != 5 or len(self.P0_sigma) != 5:
             raise ValueError("imu_density needs 3 values, x0 and P0_sigma 5")
         if not np.all(np.isfinite(self.x0)):
@@ -90,6 +99,7 @@ class EkfSlam:
         self.config = config
         self.state = State(config.max_dim, config.x0, np.diag(np.square(config.P0_sigma)))
         self.propagator = Propagator(config.imu_density)
+        self.odometry_propagator = OdometryPropagator(config.odometry_density)
         self.initializer = initializer
         self.t = None if t0 is None else float(t0)
         self.landmarks: dict[int, tuple] = {}  # source id -> state key
@@ -106,9 +116,19 @@ class EkfSlam:
         """
         if not isinstance(imu, ImuSample):
             raise SampleError(f"expected an ImuSample, got {type(imu).__name__}")
-        t_end = imu.t if t_end is None else float(t_end)
-        if not math.isfinite(t_end) or t_end > imu.t + TIME_TOLERANCE:
-            raise TimeError(f"cannot predict past the sample's time {imu.t} (asked {t_end})")
+        self._predict(self.propagator, imu, (imu.wz, imu.fx, imu.fy), t_end)
+
+    def predict_odometry(self, odo: OdometrySample, t_end: float | None = None) -> None:
+        """``predict`` with odometry as the motion input (``odometry.py``): a wheeled robot
+        with no IMU. The same transaction, time rules and first-estimates handling."""
+        if not isinstance(odo, OdometrySample):
+            raise SampleError(f"expected an OdometrySample, got {type(odo).__name__}")
+        self._predict(self.odometry_propagator, odo, (odo.v, odo.w, 0.0), t_end)
+
+    def _predict(self, propagator, sample, u, t_end: float | None) -> None:
+        t_end = sample.t if t_end is None else float(t_end)
+        if not math.isfinite(t_end) or t_end > sample.t + TIME_TOLERANCE:
+            raise TimeError(f"cannot predict past the sample's time {sample.t} (asked {t_end})")
         if self.t is None:
             self.t = t_end
             return
@@ -118,11 +138,11 @@ class EkfSlam:
         if dt <= TIME_TOLERANCE:
             return
         if dt > self.config.max_dt * (1.0 + 1e-9):  # bridged steps may round a hair above
-            raise TimeError(f"IMU interval {dt:.3f} s exceeds max_dt {self.config.max_dt} s")
+            raise TimeError(f"motion interval {dt:.3f} s exceeds max_dt {self.config.max_dt} s")
         st = self.state
         xv0, Pvv0, phi0 = st.x[:N_VEHICLE].copy(), st.P_vehicle.copy(), st._phi
         try:
-            self.propagator.propagate(st, (imu.wz, imu.fx, imu.fy), dt, self._prior_xv)
+            propagator.propagate(st, u, dt, self._prior_xv)
             ok = np.all(np.isfinite(st.x[:N_VEHICLE])) and np.all(np.isfinite(st.P_vehicle))
         except NUMERICAL_ERRORS:
             ok = False
@@ -131,7 +151,7 @@ class EkfSlam:
             st.P_vehicle[...] = Pvv0
             st._phi = phi0
             self.counters["predict_rolled_back"] += 1
-            raise StateError(f"prediction over {dt:.3f} s with inputs {imu} is not finite: rolled back")
+            raise StateError(f"prediction over {dt:.3f} s with inputs {sample} is not finite: rolled back")
         self._prior_xv = None
         self.t = t_end
 
@@ -200,14 +220,19 @@ class EkfSlam:
             self._prior_xv = self.state.x[:N_VEHICLE].copy()
         rows: list[Row] = []
         unmapped: list[tuple[int, float]] = []
+        ranges = dict(frame.ranges)
         for lid, z in frame.obs:
             key = self.landmarks.get(lid)
             if key is None:
                 unmapped.append((lid, z))
                 continue
             rows.append(self.bearing_row(lid, "landmark", z, frame.pan, R, None, key))
+            if lid in ranges:
+                rows.append(self.range_row(lid, ranges[lid], key))
         result = FrameResult(frame.t)
         result.statuses += self.fuse(rows)
+        if ranges:
+            unmapped = self._initialize_from_ranges(frame, sigma, ranges, unmapped, result)
         if unmapped:
             result.statuses += self.initializer.process(self, frame.t, frame.pan, sigma, unmapped)
         return result
@@ -233,6 +258,68 @@ class EkfSlam:
         _, Z_pose, Z_l = bearing.predict(pose_lin, lm_lin, pan)
         idx = np.array([*pose_idx, lm_off, lm_off + 1])
         return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
+
+    def range_row(self, source_id, r: float, lm_key) -> Row:
+        """The linearized range of landmark ``lm_key`` from the vehicle (innovation at the
+        latest estimate, Jacobian at the first estimates with FEJ, as ``bearing_row``)."""
+        st = self.state
+        pose = st.x[list(POSE)]
+        pose_lin = self._prior_xv[list(POSE)] if self.fej and self._prior_xv is not None else pose
+        lm_off = st.block(lm_key).offset
+        r_hat = ranging.predict(pose, st.mean(lm_key), jacobians=False)
+        lm_lin = st.first_estimate(lm_key) if self.fej else st.mean(lm_key)
+        _, Z_pose, Z_l = ranging.predict(pose_lin, lm_lin)
+        idx = np.array([*POSE, lm_off, lm_off + 1])
+        return Row(source_id, "range", idx, np.concatenate([Z_pose, Z_l]), r - r_hat,
+                   self.config.sigma_range**2)
+
+    def _initialize_from_ranges(self, frame, sigma, ranges, unmapped, result):
+        """A new landmark seen with a range is placed at once from its range and bearing (the
+        exact Jacobians carry its correlation with the pose); one already being initialized
+        from bearings stays with the initializer. Returns the bearings left for it."""
+        left = []
+        for lid, z in unmapped:
+            if lid not in ranges or self.initializer.owns(lid):
+                left.append((lid, z))
+                continue
+            if len(self.landmarks) >= self.config.max_landmarks:
+                self.counters["map_full"] += 1
+                continue
+            pose = self.state.x[list(POSE)]
+            point, L_pose, L_z = ranging.from_range_bearing(pose, frame.pan, z, ranges[lid])
+            noise = L_z @ np.diag([sigma**2, self.config.sigma_range**2]) @ L_z.T
+            key = ("lm", lid)
+            # The first estimate of the pose's Jacobian is the current pose (FEJ keeps it).
+            self.state.augment(key, point, list(POSE), L_pose, noise)
+            self.add_landmark(lid, InitRecord(
+                source_id=lid, t=self.t, first_t=self.t, sightings=1, parallax=float("nan"),
+                point_from_pair=point.copy(), point=point.copy(),
+                cov=self.state.cov(key).copy(), method="range-bearing", trigger="range"), key)
+            self.counters["initialized_from_range"] += 1
+        return left
+
+    def update_body_velocity(self, t: float, forward: float, sigma_forward: float,
+                             sigma_lateral: float) -> list[MeasurementStatus]:
+        """Fuse a measured forward speed and the non-slip zero lateral speed
+        (``body_velocity.py``) at the filter's current time, all or nothing."""
+        for name, v in (("forward", forward), ("sigma_forward", sigma_forward), ("sigma_lateral", sigma_lateral)):
+            if not math.isfinite(v) or (name != "forward" and v <= 0.0):
+                raise SampleError(f"{name}: must be finite{'' if name == 'forward' else ' and > 0'}, got {v}")
+        if self.t is None or abs(t - self.t) > TIME_TOLERANCE:
+            raise TimeError(f"velocity at {t} but the filter is at {self.t}: predict to it first")
+        saved = self._save()
+        try:
+            if self.fej and self._prior_xv is None:
+                self._prior_xv = self.state.x[:N_VEHICLE].copy()
+            xv = self.state.x[:N_VEHICLE]
+            lin = self._prior_xv if self.fej else None
+            statuses = self.fuse(body_velocity.rows(xv, forward, sigma_forward, sigma_lateral, lin))
+            self.state.check_health()
+        except NUMERICAL_ERRORS as e:
+            self._restore(saved)
+            self.counters["velocity_rolled_back"] += 1
+            raise StateError(f"velocity at {t} rolled back: {e}") from None
+        return statuses
 
     def pose_first_estimate(self) -> np.ndarray:
         """The vehicle pose a new clone should keep as its first estimate."""

@@ -1,0 +1,47 @@
+"""A body-velocity measurement (wheel odometry beside an IMU): the vehicle's velocity in its own
+frame, forward ``u`` and lateral ``l``.
+
+``[u, l] = R(psi)^T [vx, vy]``. A wheel encoder measures ``u``; a vehicle that does not slip has
+``l = 0``, fused as a measurement of its own with its own (usually larger) noise, since it holds
+only as well as the tyres grip. Jacobians ``Z_x = d[u, l] / d[psi, vx, vy]`` (2 x 3). Both are
+invariant to a rotation of the whole world (``Z_x [1, J v] = 0``), so they add no information
+about the unobservable global heading, whichever linearization point is used.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .updater import Row
+from .vehicle import PSI, VX, VY
+
+#: The vehicle states a body velocity depends on.
+STATES = (PSI, VX, VY)
+
+
+def predict(xv, jacobians: bool = True):
+    """``[forward, lateral]`` speed of vehicle state ``xv`` and, if asked, ``Z_x`` (2 x 3)."""
+    psi, vx, vy = xv[PSI], xv[VX], xv[VY]
+    c, s = math.cos(psi), math.sin(psi)
+    u = c * vx + s * vy
+    lat = -s * vx + c * vy
+    z = np.array([u, lat])
+    if not jacobians:
+        return z
+    Z_x = np.array([[lat, c, s], [-u, -s, c]])
+    return z, Z_x
+
+
+def rows(xv, forward: float, sigma_forward: float, sigma_lateral: float,
+         xv_lin=None, source_id: int = 0) -> list[Row]:
+    """The two update rows of one measured forward speed: ``forward`` with ``sigma_forward``
+    and the non-slip ``lateral = 0`` with ``sigma_lateral`` (innovations at ``xv``, Jacobians at
+    ``xv_lin``, default ``xv``: the filter passes its prior for first-estimates Jacobians)."""
+    z_hat = predict(xv, jacobians=False)
+    _, Z_x = predict(xv if xv_lin is None else xv_lin)
+    idx = np.array(STATES)
+    return [
+        Row(source_id, "speed", idx, Z_x[0], float(forward - z_hat[0]), sigma_forward**2),
+        Row(source_id, "lateral", idx, Z_x[1], float(-z_hat[1]), sigma_lateral**2),
+    ]
