@@ -1,4 +1,4 @@
-"""The ``bslam`` command: run | sim | echo | record | replay | demo | config | health | eval."""
+"""The ``bslam`` command: run | sim | echo | record | replay | demo | config | health | dataset | eval."""
 from __future__ import annotations
 
 import argparse
@@ -202,7 +202,10 @@ def main(argv: list[str] | None = None) -> int:
     _add_tool_flags(p_health)
     p_health.add_argument("--timeout", type=float, default=2.0)
 
+    from sim.datasets import cli as dataset_cli
     from sim.evaluation import cli as eval_cli
+
+    dataset_cli.add_arguments(sub.add_parser("dataset", help="run the filter on a real data set"))
 
     p_eval = sub.add_parser("eval", help="Monte Carlo evaluation of the initializers")
     eval_cli.add_arguments(p_eval)
@@ -269,6 +272,8 @@ def main(argv: list[str] | None = None) -> int:
         from .tools import health
 
         return health(_keys(args), _tool_zenoh(args), args.timeout)
+    if args.command == "dataset":
+        return dataset_cli.main(args)
     if args.command == "eval":
         return eval_cli.main(args, "bslam " + " ".join(argv))
     return 2
