@@ -37,8 +37,10 @@ def main(args) -> int:
                           duration=args.duration, jacobians=args.jacobians)
     if args.estimate_noise:
         best, _ = mrclam.estimate_noise(ds, rc, log=lambda s: print(s, file=sys.stderr))
-        print(json.dumps({"sigma_bearing": best.sigma_bearing, "sigma_range": best.sigma_range,
-                          "odometry_density": list(best.odometry_density)}))
+        rho = mrclam.innovation_correlation(mrclam.run(ds, best).statuses)
+        print(json.dumps({"sigma_bearing_ml": best.sigma_bearing, "sigma_range_ml": best.sigma_range,
+                          "odometry_density_ml": list(best.odometry_density), "bearing_lag1_correlation": rho,
+                          "sigma_bearing_white_equivalent": mrclam.white_equivalent(best.sigma_bearing, rho)}))
     try:
         rr = mrclam.run(ds, rc)
     except ValueError as e:

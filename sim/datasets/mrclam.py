@@ -40,7 +40,7 @@ DATASET1_SWAP = {11: (3.15071999, 2.38294871), 17: (0.03596156, -2.84396626)}
 #: and the range standard deviation for the yardstick.
 SIGMA_BEARING = 0.025
 SIGMA_RANGE = 0.15
-ODOMETRY_DENSITY = (0.04, 0.045, 0.01)
+ODOMETRY_DENSITY = (0.047, 0.053, 0.01)
 #: The robots travel and turn less than commanded: true = scale x commanded (forward speed, yaw
 #: rate), calibrated on the range-bearing runs of robots 1 and 2 (docs/real-data.md#noise).
 ODOMETRY_SCALE = (0.925, 0.92)
@@ -351,11 +351,29 @@ def nis_stats(statuses) -> dict:
     }
 
 
+def features_at_end(filt: EkfSlam) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The inverse-depth features the linearity test has not yet converted, as points with their
+    first-order covariance. They are not in the map (the score counts converted landmarks only);
+    they are reported beside it, since they are estimates in the state, fused like the rest."""
+    out = {}
+    if filt.initializer.name == "inverse-depth":
+        for p in filt.pending():
+            if p.point is not None and np.all(np.isfinite(p.cov)):
+                out[p.source_id] = (p.point.copy(), p.cov.copy())
+    return out
+
+
+def _rows(lms) -> list:
+    return [[int(s), float(m[0]), float(m[1]), float(P[0, 0]), float(P[0, 1]), float(P[1, 1])]
+            for s, (m, P) in sorted(lms.items())]
+
+
 def result_json(ds: Dataset, rc: RunConfig, rr: RunResult) -> dict:
     lms = rr.filt.landmark_estimates()
+    features = features_at_end(rr.filt)
     out = {
-        "landmarks": [[int(s), float(m[0]), float(m[1]), float(P[0, 0]), float(P[0, 1]), float(P[1, 1])]
-                      for s, (m, P) in sorted(lms.items())],
+        "landmarks": _rows(lms),
+        "inverse_depth_at_end": _rows(features),
         "frame": "the robot's starting frame (x forward, y left, origin at its start); covariance in m^2",
         "robot": ds.robot,
         "initializer": rc.initializer,
@@ -369,6 +387,9 @@ def result_json(ds: Dataset, rc: RunConfig, rr: RunResult) -> dict:
     }
     if ds.survey is not None:
         out["score"] = score(lms, ds.survey, rr.statuses)
+        if features:
+            sc = score({**lms, **features}, ds.survey)
+            out["score"]["with_features_at_end"] = {k: sc[k] for k in ("mapped", "rmse", "median", "max") if k in sc}
         out["survey_note"] = ds.survey_note
     return out
 
@@ -383,7 +404,10 @@ def format_score(res: dict) -> str:
     nis = s["nis"]
     return (f"{head} mapped {s['mapped']}/{s['of']}, map RMSE {s['rmse']:.3f} m, median {s['median']:.3f} m, "
             f"max {s['max']:.3f} m, map NEES {s['map_nees']:.2f}; NIS mean {nis.get('mean', float('nan')):.2f}, "
-            f"within 95% {nis.get('within_95', float('nan')):.2f}, gated {nis.get('gated', float('nan')):.3f}")
+            f"within 95% {nis.get('within_95', float('nan')):.2f}, gated {nis.get('gated', float('nan')):.3f}"
+            + ("" if "with_features_at_end" not in s else
+               " (with the inverse-depth features left at the end: {mapped}/15, RMSE {rmse:.3f} m, median {median:.3f} m)"
+               .format(**s["with_features_at_end"])))
 
 
 # --- noise from the data ---------------------------------------------------------------------
@@ -431,3 +455,28 @@ def estimate_noise(ds: Dataset, start: RunConfig, passes: int = 2, log=print) ->
             cands = [with_(best, key, base * f) for f in NOISE_STEPS]
             best = min(cands, key=nll)
     return best, history
+
+
+def innovation_correlation(statuses, kind: str = "landmark", max_gap: float = 0.5) -> float:
+    """Correlation of consecutive normalized innovations of the same landmark (sightings at most
+    ``max_gap`` apart): 0 for white measurement noise."""
+    last: dict = {}
+    a, b = [], []
+    for s in statuses:
+        if s.kind != kind or not math.isfinite(s.nis):
+            continue
+        e = s.innovation / math.sqrt(s.innovation_variance)
+        prev = last.get(s.source_id)
+        if prev is not None and s.t - prev[0] <= max_gap:
+            a.append(prev[1])
+            b.append(e)
+        last[s.source_id] = (s.t, e)
+    return float(np.corrcoef(a, b)[0, 1]) if len(a) > 2 else float("nan")
+
+
+def white_equivalent(sigma: float, rho: float) -> float:
+    """The white-noise sigma that carries the information of AR(1) noise with lag-one
+    correlation ``rho``: the variance of a mean of many correlated samples is
+    ``sigma^2 (1 + rho) / (1 - rho)`` per sample."""
+    rho = min(max(rho, 0.0), 0.95)
+    return sigma * math.sqrt((1.0 + rho) / (1.0 - rho))
