@@ -411,9 +411,11 @@ def format_score(res: dict) -> str:
 
 
 # --- noise from the data ---------------------------------------------------------------------
-#: What ``estimate_noise`` varies, and the factors it tries around the current value.
-NOISE_KEYS = ("sigma_bearing", "sigma_range", "density_v", "density_w")
+#: What ``estimate_noise`` varies, and the factors it tries around the current value (the
+#: odometry scale factors: the values it tries).
+NOISE_KEYS = ("scale_v", "scale_w", "sigma_bearing", "sigma_range", "density_v", "density_w")
 NOISE_STEPS = (0.5, 0.7, 1.0, 1.4, 2.0)
+SCALE_STEPS = (0.88, 0.9, 0.92, 0.94, 0.96, 1.0)
 
 
 def innovation_nll(statuses) -> float:
@@ -423,37 +425,44 @@ def innovation_nll(statuses) -> float:
                      if s.kind in ("landmark", "range") and math.isfinite(s.nis)))
 
 
-def estimate_noise(ds: Dataset, start: RunConfig, passes: int = 2, log=print) -> tuple[RunConfig, list]:
-    """Maximum likelihood of the innovations of the range-bearing filter (no survey, no ground
-    truth: the robot's own data), by coordinate search over ``NOISE_KEYS``. The lateral slip
-    density stays at its small default (it only keeps the vehicle block positive definite)."""
-    def with_(rc, key, value):
-        if key.startswith("density"):
-            d = list(rc.odometry_density)
-            d["vw".index(key[-1])] = value
-            return replace(rc, odometry_density=tuple(d))
-        return replace(rc, **{key: value})
+def _get(rc: RunConfig, key: str) -> float:
+    if key.startswith("density"):
+        return rc.odometry_density["vw".index(key[-1])]
+    if key.startswith("scale"):
+        return rc.odometry_scale["vw".index(key[-1])]
+    return getattr(rc, key)
 
-    def get(rc, key):
-        return rc.odometry_density["vw".index(key[-1])] if key.startswith("density") else getattr(rc, key)
 
+def _with(rc: RunConfig, key: str, value: float) -> RunConfig:
+    for prefix, name in (("density", "odometry_density"), ("scale", "odometry_scale")):
+        if key.startswith(prefix):
+            v = list(getattr(rc, name))
+            v["vw".index(key[-1])] = value
+            return replace(rc, **{name: tuple(v)})
+    return replace(rc, **{key: value})
+
+
+def estimate_noise(ds: Dataset, start: RunConfig, passes: int = 1, log=print) -> tuple[RunConfig, list]:
+    """Maximum likelihood of the innovations of the range-bearing filter (no survey and no
+    ground truth: the robot's own odometry, bearings and ranges), by coordinate search over
+    ``NOISE_KEYS``: the odometry scale factors, then the noise. The lateral slip density stays
+    at its small default (it only keeps the vehicle block positive definite)."""
     best = replace(start, with_range=True)
     cache: dict = {}
     history = []
 
     def nll(rc):
-        k = (rc.sigma_bearing, rc.sigma_range, rc.odometry_density)
+        k = tuple(_get(rc, key) for key in NOISE_KEYS)
         if k not in cache:
             cache[k] = innovation_nll(run(ds, rc).statuses)
-            history.append({**{key: get(rc, key) for key in NOISE_KEYS}, "nll": cache[k]})
+            history.append({**dict(zip(NOISE_KEYS, k)), "nll": cache[k]})
             log(f"  {history[-1]}")
         return cache[k]
 
     for _ in range(passes):
         for key in NOISE_KEYS:
-            base = get(best, key)
-            cands = [with_(best, key, base * f) for f in NOISE_STEPS]
-            best = min(cands, key=nll)
+            values = SCALE_STEPS if key.startswith("scale") else [_get(best, key) * f for f in NOISE_STEPS]
+            best = min((_with(best, key, v) for v in values), key=nll)
     return best, history
 
 
