@@ -44,7 +44,7 @@ def cost() -> int:
     with tempfile.TemporaryDirectory(prefix="bslam-cost-") as d:
         path = os.path.join(d, "c.ckpt")
         for e in run.events():
-            seq.add_imu(e) if isinstance(e, ImuSample) else seq.add_frame(e)
+            seq.add_motion(e) if isinstance(e, ImuSample) else seq.add_measurement(e)
             if not marks or len(filt.landmarks) < marks[0]:
                 continue
             marks.pop(0)

@@ -20,8 +20,15 @@ MAX_BYTES = 8 * 1024 * 1024
 MAX_RECORD_BYTES = 256 * 1024
 
 
+#: Capabilities a driver declares in ``capabilities``; the loop uses exactly those.
+PAN_SOURCE = "pan_source"  # ``pan.at(t)``: the camera's pan at a time (a gimbal), for frames without one
+ESTIMATE_SINK = "estimate_sink"  # ``set_estimate(t, xv, P)``: takes the published estimate back
+LINK_HEALTH = "link_health"  # ``stats()`` reports ``link`` ("down") and ``clock_rate_mismatch``
+
+
 class Driver(Protocol):
     name: str
+    capabilities: frozenset[str]
 
     def pump(self) -> None:
         """Move what is due into the inbox (for sources the loop drives; a no-op for callbacks)."""

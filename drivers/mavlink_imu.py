@@ -31,6 +31,7 @@ from pymavlink import mavutil  # noqa: E402
 from service.protocol import encode_imu  # noqa: E402
 from service.samples import ImuSample  # noqa: E402
 
+from .base import ESTIMATE_SINK, LINK_HEALTH, PAN_SOURCE  # noqa: E402
 from .mavlink_time import RATE_SPAN, ClockMapper  # noqa: E402
 from .pan_track import PanTrack  # noqa: E402
 
@@ -98,7 +99,7 @@ class MavlinkImuDriver:
     def __init__(self, inbox, url: str, rate_hz: float = 100.0, fallback_after: float = 3.0,
                  request_every: float = 5.0, odometry_rate_hz: float = 0.0, system_id: int = 1,
                  source_system: int = 254, clock=time.time, start: bool = True,
-                 link_timeout: float = 5.0, retry_preferred_every: float = 10.0):
+                 link_timeout: float = 5.0, retry_preferred_every: float = 10.0, gimbal_pan: bool = False):
         self.inbox = inbox
         self.url = url
         self.rate_hz = float(rate_hz)
@@ -113,6 +114,9 @@ class MavlinkImuDriver:
         self.counters: Counter[str] = Counter()
         self.time = ClockMapper()
         self.pan = PanTrack()  # the gimbal's pan, when the autopilot reports one
+        # What the loop may use (drivers/base.py): declared, never probed.
+        self.capabilities = frozenset(
+            {LINK_HEALTH} | ({PAN_SOURCE} if gimbal_pan else set()) | ({ESTIMATE_SINK} if odometry_rate_hz > 0 else set()))
         self.replay = url.endswith((".tlog", ".mavlink", ".bin")) or os.path.isfile(url)
         self.active = PREFERRED  # the message we use; the others are ignored while it flows
         self.acks: dict[int, int] = {}

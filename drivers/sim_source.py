@@ -12,6 +12,7 @@ from service.protocol import encode_imu
 
 class SimImuDriver:
     name = "imu:sim"
+    capabilities: frozenset[str] = frozenset()
 
     def __init__(self, inbox, scenario: str, seed: int, speed: float = 1.0, epoch: float = 0.0, clock=time.monotonic):
         from sim.simulate import simulate

@@ -7,6 +7,8 @@ from .base import Inbox
 
 
 class ZenohInput:
+    capabilities: frozenset[str] = frozenset()
+
     def __init__(self, session, key: str, kind: str, name: str, inbox: Inbox):
         self.name = name
         self.kind = kind

@@ -7,6 +7,8 @@ import logging
 import os
 import sys
 
+from drivers import IMU_SOURCES
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
@@ -51,7 +53,8 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", metavar="FILE", help="a full zenoh JSON5 configuration")
     p.add_argument("--vehicle", help="vehicle id (default v1)")
     p.add_argument("--prefix", help="key prefix (default bslam)")
-    p.add_argument("--imu", choices=("zenoh", "sim", "mavlink"), help="IMU source (default zenoh)")
+    p.add_argument("--imu", choices=tuple(IMU_SOURCES), help="IMU source (default zenoh): "
+                   + "; ".join(f"{k}: {what}" for k, (_, what) in IMU_SOURCES.items()))
     p.add_argument("--mavlink", metavar="URL", help="pymavlink connection string for --imu mavlink")
     p.add_argument("--scenario", help="simulator scenario for --imu sim")
     p.add_argument("--seed", type=int)

@@ -102,6 +102,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "max_clones": (96, "", "pose clones held by a delayed initializer at once"),
         "max_dt": (0.5, "s", "longest IMU interval integrated in one step"),
         "jacobians": ("fej", "", "fej (first-estimates) or standard"),
+        "motion": ("imu", "", "the propagation input: a registered motion source (imu; see service/sensors.py)"),
         "x0": ([0.0, 0.0, 0.0, 0.0, 0.0], "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),
         "sigma0": ([math.radians(0.1), 0.01, 0.01, 0.01, 0.01], "same", "initial standard deviations"),
     },
@@ -246,8 +247,10 @@ class ServiceConfig:
                     raise ConfigError(f"health.{k}: expected 5 finite values >= 0, got {v}")
             elif not v > 0:
                 raise ConfigError(f"health.{k}: must be > 0, got {v}")
-        if cfg["imu"]["source"] not in ("zenoh", "sim", "mavlink"):
-            raise ConfigError(f"imu.source: must be zenoh, sim or mavlink, got {cfg['imu']['source']!r}")
+        from drivers import IMU_SOURCES
+
+        if cfg["imu"]["source"] not in IMU_SOURCES:
+            raise ConfigError(f"imu.source: must be one of {', '.join(IMU_SOURCES)}, got {cfg['imu']['source']!r}")
         if not cfg["checkpoint"]["interval"] > 0:
             raise ConfigError(f"checkpoint.interval: must be > 0 s, got {cfg['checkpoint']['interval']}")
         if cfg["sim"]["speed"] <= 0:
@@ -267,6 +270,12 @@ class ServiceConfig:
             fc.validate()
         except (ValueError, TypeError) as e:
             raise ConfigError(f"filter: {e}") from None
+        from .sensors import SENSORS
+
+        motion = SENSORS.get(f["motion"])
+        if motion is None or motion.motion is None:
+            sources = ", ".join(m.kind for m in SENSORS if m.motion is not None)
+            raise ConfigError(f"filter.motion: {f['motion']!r} is not a motion source ({sources})")
         if ini["name"] not in NAMES:
             raise ConfigError(f"initializer.name: unknown {ini['name']!r}; choose one of {', '.join(NAMES)}")
         try:
@@ -277,6 +286,10 @@ class ServiceConfig:
 
     def section(self, name: str) -> dict:
         return self.raw[name]
+
+    @property
+    def motion_input(self) -> str:
+        return self.raw["filter"]["motion"]
 
     def make_initializer(self):
         return make_initializer(self.raw["initializer"]["name"], **self.raw["initializer"]["params"])

@@ -18,11 +18,10 @@ from .estimator import bearing, vehicle
 from .estimator.filter import EkfSlam
 from .fusion import FusionBuffer, GapModel
 from .health import Flag, Health, InnovationMonitor, names, status
-from .samples import ImuSample, Limits
+from .samples import Limits
+from .sensors import SENSORS, Registry
 
 log = logging.getLogger("bslam")
-
-DECODERS = {"imu": protocol.decode_imu, "bearings": lambda p: [protocol.decode_bearings(p)]}
 
 
 class RateLimitedLog:
@@ -45,16 +44,19 @@ class RateLimitedLog:
 
 
 class Engine:
-    def __init__(self, cfg: ServiceConfig, log_interval: float | None = None):
+    def __init__(self, cfg: ServiceConfig, log_interval: float | None = None,
+                 sensors: Registry | None = None):
         self.cfg = cfg
         loop = cfg.section("loop")
         h = cfg.section("health")
-        self.filt = EkfSlam(cfg.filter, cfg.make_initializer())
+        self.sensors = sensors or SENSORS
+        motion, updates = self.sensors.models(cfg.filter, cfg.motion_input)
+        self.filt = EkfSlam(cfg.filter, cfg.make_initializer(), motion=motion, updates=updates)
         self.limits = Limits(**cfg.section("limits"))
         self.health = Health(h["hold"], h["imu_timeout"], h["camera_timeout"])
         self.gap_model = GapModel(h["gap_yaw_rate"], h["gap_accel"], h["gap_max_speed"], h["unknown_gap"])
         self.fusion = FusionBuffer(self.filt, loop["latency"], loop["max_future"], self.gap_model,
-                                   h["rejoin_after"], h["min_frame_interval"], self.health)
+                                   h["rejoin_after"], h["min_frame_interval"], self.health, self.sensors)
         self.monitor = InnovationMonitor()
         self.snapshot_interval = h["snapshot_interval"]
         self.recovery_sigmas = np.array(h["divergence_sigmas"], dtype=float)
@@ -85,13 +87,12 @@ class Engine:
             self._reject("unknown_kind", f"record kind of type {type(kind).__name__}")
             return
         self.received[kind] += 1
-        try:
-            decode = DECODERS[kind]
-        except KeyError:
+        sensor = self.sensors.get(kind)
+        if sensor is None:
             self._reject(f"{kind}:unknown_kind", "no decoder")
             return
         try:
-            samples = decode(payload)
+            samples = sensor.decode(payload)
         except protocol.ProtocolError as e:
             self._reject(f"{kind}:{e.reason}", str(e))
             return
@@ -109,9 +110,9 @@ class Engine:
                 continue
             if reason:
                 self._reject(f"{kind}:{reason}", f"t={s.t}")
-            elif isinstance(s, ImuSample):
+            elif isinstance(s, self.filt.motion.sample_type):
                 self.health.imu_arrived(wall)
-            else:
+            elif sensor.camera:
                 self.health.frame_arrived(wall)
             self._supervise(repair=self.fusion.rejected["filter_StateError"] != faults)
 

@@ -8,8 +8,9 @@ samples are added, never on a clock, so replaying a recorded input stream is bit
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections import Counter, deque
+from collections import Counter, defaultdict, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,7 @@ from .estimator.filter import EkfSlam, FrameResult, TimeError
 from .estimator.sequencer import Sequencer
 from .estimator.state import StateError
 from .health import Flag, Health
-from .samples import BearingFrame, ImuSample
+from .sensors import SENSORS, Registry, Sensor
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,8 @@ class GapModel:
 class FusionBuffer:
     def __init__(self, filt: EkfSlam, latency: float = 0.15, max_future: float = 2.0,
                  gap_model: GapModel | None = None, rejoin_after: int = 10,
-                 min_frame_interval: float = 0.02, health: Health | None = None):
+                 min_frame_interval: float = 0.02, health: Health | None = None,
+                 registry: Registry | None = None):
         if not (latency >= 0.0 and max_future > 0.0 and rejoin_after >= 1 and min_frame_interval >= 0.0):
             raise ValueError("latency must be >= 0, max_future > 0, rejoin_after >= 1, min_frame_interval >= 0")
         self.filt = filt
@@ -67,29 +69,35 @@ class FusionBuffer:
         self.rejoin_after = int(rejoin_after)
         self.min_frame_interval = float(min_frame_interval)
         self.health = health or Health()
-        self.sequencer = Sequencer(filt)
-        self._imu: deque[ImuSample] = deque()  # accepted, not yet fused (newer than the horizon)
-        self._other_timeline: list[ImuSample] = []  # consistent samples off the current clock
-        self._frame_times: deque[float] = deque(maxlen=64)  # recently accepted frames
+        self.registry = registry or SENSORS
+        # The motion input ("imu": the IMU, or whatever the filter propagates with).
+        self._imu: deque = deque()  # accepted, not yet fused (newer than the horizon)
+        self._other_timeline: list = []  # consistent samples off the current clock
+        # Recently accepted measurement times, per kind (duplicates).
+        self._times: defaultdict[str, deque[float]] = defaultdict(lambda: deque(maxlen=64))
         self.latest_imu_t: float | None = None
         self._on_clock = 0  # samples accepted on the current clock
         self.rejected: Counter[str] = Counter()
+        self.sequencer = Sequencer(filt, self.rejected)
         self.accepted: Counter[str] = Counter()
         self.results: deque[FrameResult] = deque(maxlen=256)  # fused frames not yet published
         self.last_error: str | None = None
         self._resume: tuple | None = None  # (checkpoint time, callback): see resume()
 
     # --- input -------------------------------------------------------------------------------
-    def add(self, sample: ImuSample | BearingFrame) -> str | None:
-        """Take one sample; returns the rejection reason, or None if it was accepted."""
-        reason = self._add_imu(sample) if isinstance(sample, ImuSample) else self._add_frame(sample)
+    def add(self, sample) -> str | None:
+        """Take one sample of any registered kind; returns the rejection reason, or None if it
+        was accepted. The filter's motion input drives the clock, every other kind waits for it."""
+        sensor = self.registry.of(sample)
+        motion = isinstance(sample, self.filt.motion.sample_type)
+        reason = self._add_imu(sample) if motion else self._add_measurement(sensor, sample)
         if reason:
             self.rejected[reason] += 1
         else:
-            self.accepted["imu" if isinstance(sample, ImuSample) else "frame"] += 1
+            self.accepted[sensor.label] += 1
         return reason
 
-    def _add_imu(self, s: ImuSample) -> str | None:
+    def _add_imu(self, s) -> str | None:
         if self._resume is not None and self.latest_imu_t is None:
             self._resume_reanchor(s)
         latest = self.latest_imu_t
@@ -111,7 +119,7 @@ class FusionBuffer:
             return None
         return "imu_not_increasing" if s.t <= latest else "imu_time_jump"
 
-    def _accept_imu(self, s: ImuSample) -> None:
+    def _accept_imu(self, s) -> None:
         last = self.latest_imu_t if self.latest_imu_t is not None else self.filt.t
         if last is not None and s.t - last > self.filt.config.max_dt:
             # Flagged on arrival, not when the gap reaches the fusion horizon: the output
@@ -124,29 +132,32 @@ class FusionBuffer:
         self._imu.append(s)
         self._fuse_to(s.t - self.latency)
 
-    def _add_frame(self, f: BearingFrame) -> str | None:
+    def _add_measurement(self, sensor: Sensor, m) -> str | None:
         filt_t = self.filt.t
-        if filt_t is not None and f.t < filt_t:
-            return "frame_late"
-        if self.latest_imu_t is None:
-            return "frame_before_imu"
-        if f.t > self.latest_imu_t + self.max_future:
-            return "frame_future"
-        # A camera gives one frame per exposure: a frame at (nearly) the time of one already
-        # taken is a duplicate or a flood, and fusing it again would count its bearings twice.
-        if any(abs(f.t - t) < self.min_frame_interval for t in self._frame_times):
-            return "frame_duplicate"
-        self._frame_times.append(f.t)
-        self.sequencer.add_frame(f)
+        if filt_t is not None and m.t < filt_t:
+            return f"{sensor.label}_late"
+        # Before the first motion sample of a clock nothing can be fused: its interval is unknown.
+        if self.latest_imu_t is None or (filt_t is None and m.t < self._imu[0].t):
+            return f"{sensor.label}_before_imu"
+        if m.t > self.latest_imu_t + self.max_future:
+            return f"{sensor.label}_future"
+        if sensor.dedupe:
+            # A camera gives one frame per exposure: a frame at (nearly) the time of one already
+            # taken is a duplicate or a flood, and fusing it again would count its bearings twice.
+            times = self._times[sensor.kind]
+            if any(abs(m.t - t) < self.min_frame_interval for t in times):
+                return f"{sensor.label}_duplicate"
+            times.append(m.t)
+        self.sequencer.add_measurement(m)
         return None
 
     # --- clocks ------------------------------------------------------------------------------
-    def _reanchor(self, samples: list[ImuSample]) -> None:
+    def _reanchor(self, samples: list) -> None:
         """Leave the old clock for the new one that ``samples`` run on; the map is kept."""
         old = self.latest_imu_t
         self.flush()  # what the old clock still had behind the horizon
         self.rejected["frame_dropped_reanchor"] += self.sequencer.clear()
-        self._frame_times.clear()
+        self._times.clear()
         t0 = samples[0].t
         if self._on_clock < self.rejoin_after:
             # The old clock had fewer samples than the new one needs to be believed: it was
@@ -186,7 +197,7 @@ class FusionBuffer:
         then called with the position sigma from before."""
         self._resume = None if t is None else (float(t), on_reanchor)
 
-    def _resume_reanchor(self, s: ImuSample) -> None:
+    def _resume_reanchor(self, s) -> None:
         (t_ck, callback), self._resume = self._resume, None
         gap = s.t - t_ck if s.t > t_ck else self.gap_model.unknown_gap
         before = vehicle.position_sigma(self.filt.state.P_vehicle)
@@ -215,7 +226,7 @@ class FusionBuffer:
                 self.last_error = str(e)
                 self.health.event(Flag.NUMERICAL_FAULT, self.filt.t)
 
-    def _advance(self, s: ImuSample) -> None:
+    def _advance(self, s) -> None:
         filt = self.filt
         gap = None if filt.t is None else s.t - filt.t
         max_dt = filt.config.max_dt
@@ -234,9 +245,9 @@ class FusionBuffer:
                 filt.state.inflate_vehicle(np.sqrt(np.maximum(target - grown, 0.0)))
                 grown = target
                 if i < steps:
-                    bridge = ImuSample(t0 + gap * i / steps, s.wz, s.fx, s.fy)
-                    self.results.extend(self.sequencer.add_imu(bridge))
-        self.results.extend(self.sequencer.add_imu(s))
+                    bridge = dataclasses.replace(s, t=t0 + gap * i / steps)
+                    self.results.extend(self.sequencer.add_motion(bridge))
+        self.results.extend(self.sequencer.add_motion(s))
 
     def flush(self) -> None:
         """Fuse everything buffered (end of input)."""
@@ -254,7 +265,7 @@ class FusionBuffer:
             if not pending:
                 return None, xv, P
             t = pending.pop(0).t  # the first sample starts the clock, as it will in the filter
-        density = filt.propagator.imu_density
+        motion = filt.motion
         max_dt = filt.config.max_dt
         for s in pending:
             dt = s.t - t
@@ -266,8 +277,8 @@ class FusionBuffer:
             try:
                 xv_next, P_next = xv, P
                 for _ in range(steps):
-                    xv_next, F_x, F_u = vehicle.propagate(xv_next, (s.wz, s.fx, s.fy), dt / steps)
-                    P_next = F_x @ P_next @ F_x.T + F_u @ vehicle.input_noise(density, dt / steps) @ F_u.T
+                    xv_next, X_x, Q = motion.propagate(xv_next, s, dt / steps)
+                    P_next = X_x @ P_next @ X_x.T + Q
                 if dt > max_dt:
                     P_next = P_next + np.diag(np.square(self.gap_model.sigmas(dt, vehicle.speed_sigma(P))))
             except (ArithmeticError, ValueError):

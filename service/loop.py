@@ -11,166 +11,140 @@ import asyncio
 import logging
 import signal
 import time
-from collections import deque
-
-from drivers.base import Inbox
 
 from . import protocol
+from .checkpoint import Writer
 from .config import ServiceConfig
 from .engine import Engine, RateLimitedLog
 from .health import Flag
+from .inputs import Inputs
+from .outputs import Outputs
 from .recording import Recorder
+from .sensors import Registry
 from .session import open_session
 
 log = logging.getLogger("bslam")
 
 
-def make_imu_driver(cfg: ServiceConfig, session, inbox):
-    source = cfg.section("imu")["source"]
-    if source == "zenoh":
-        from drivers.zenoh_imu import ZenohImuDriver
-
-        return ZenohImuDriver(session, cfg.keys, inbox)
-    if source == "sim":
-        from drivers.sim_source import SimImuDriver
-
-        s = cfg.section("sim")
-        return SimImuDriver(inbox, s["scenario"], s["seed"], s["speed"], s["epoch"])
-    if source == "mavlink":
-        from drivers.mavlink_imu import MavlinkImuDriver
-
-        m = cfg.section("mavlink")
-        return MavlinkImuDriver(inbox, m["url"], rate_hz=m["rate_hz"], fallback_after=m["fallback_after"],
-                                odometry_rate_hz=m["odometry_rate_hz"], system_id=m["system_id"],
-                                link_timeout=m["link_timeout"], retry_preferred_every=m["retry_preferred_every"])
-    raise RuntimeError(f"imu.source {source!r}: unknown")
-
-
 class Service:
-    def __init__(self, cfg: ServiceConfig, record_path: str | None = None, session=None, resume=None):
+    """The process: a fixed-rate tick that moves records from the inputs into the engine and
+    its messages to the outputs. The parts, one job each: ``Engine`` (the estimator, no I/O),
+    ``Inputs`` (drivers and the inbox), ``Outputs`` (publishers and queryables), the recorder
+    and the checkpoint writer. ``async with service:`` opens the zenoh side and closes it (with
+    a last fuse, state, map and checkpoint); ``run`` does both around the loop."""
+
+    def __init__(self, cfg: ServiceConfig, record_path: str | None = None, session=None, resume=None,
+                 sensors: Registry | None = None):
         self.cfg = cfg
-        self.engine = Engine(cfg)
+        lp = cfg.section("loop")
+        self.engine = Engine(cfg, sensors=sensors)
         if resume is not None:  # a checkpoint read by service.checkpoint.read
             self.engine.restore(resume)
-        ck = cfg.raw.get("checkpoint", {})
-        self.checkpointer = None
-        if ck.get("path"):
-            from .checkpoint import Writer
-
-            self.checkpointer = Writer(ck["path"], ck["interval"], cfg.raw, {"vehicle": cfg.keys.vehicle})
-        self._own_session = session is None
-        self.session = session
+        ck = cfg.section("checkpoint")
+        self.checkpointer: Writer | None = (
+            Writer(ck["path"], ck["interval"], cfg.raw, {"vehicle": cfg.keys.vehicle}) if ck["path"] else None)
         self.record_path = record_path
+        self.session = session
+        self._own_session = session is None
+        # Opened by __aenter__, closed by __aexit__.
+        self.inputs: Inputs | None = None
+        self.outputs: Outputs | None = None
         self.recorder: Recorder | None = None
+        self.started = asyncio.Event()
+        self.stop_event: asyncio.Event | None = None
+        # Loop statistics.
         self.ticks = 0
         self.deadline_misses = 0
         self.max_tick_s = 0.0
-        self._queries: deque = deque()
-        self._latest: dict[str, bytes] = {}
-        self.started = asyncio.Event()
-        self.stop_event: asyncio.Event | None = None
         self.tick_faults = 0
-        self._imu_reports_link = False
         self.backlog = 0
         self._dropped_seen = 0
-        self._budget_s = cfg.section("loop")["tick_budget"] / cfg.section("loop")["rate_hz"]
-        self._tick_log = RateLimitedLog(cfg.section("loop")["log_interval"])
+        self._t_start = time.monotonic()
+        self._period = 1.0 / lp["rate_hz"]
+        self._map_period = 1.0 / lp["map_rate_hz"]
+        self._diag_period = 1.0 / lp["diagnostics_rate_hz"]
+        self._next_map = self._next_diag = 0.0
+        self._budget_s = lp["tick_budget"] * self._period
+        self._tick_log = RateLimitedLog(lp["log_interval"])
 
-    # --- zenoh side --------------------------------------------------------------------------
-    def _open(self) -> None:
-        from drivers.zenoh_camera import ZenohCameraDriver
-
+    # --- the parts -----------------------------------------------------------------------------
+    async def __aenter__(self) -> "Service":
         if self.session is None:
             self.session = open_session(self.cfg.section("zenoh"))
-        k = self.cfg.keys
-        s = self.session
-        lp = self.cfg.section("loop")
-        # The one input stream, in arrival order, bounded in records and bytes.
-        self.inbox = Inbox(lp["inbox_max_records"], lp["inbox_max_bytes"], protocol.MAX_PAYLOAD_BYTES)
-        self.imu = make_imu_driver(self.cfg, s, self.inbox)
-        self.camera = ZenohCameraDriver(s, k, self.inbox)
-        use_gimbal = self.cfg.section("imu")["source"] == "mavlink" and self.cfg.section("mavlink")["gimbal_pan"]
-        self.pan_at = self.imu.pan.at if use_gimbal else None
-        self._imu_reports_link = self.cfg.section("imu")["source"] == "mavlink"
-        self.pubs = {name: s.declare_publisher(getattr(k, name)) for name in ("state", "map", "diagnostics", "status")}
-        self.queryables = [
-            s.declare_queryable(k.state, self._on_query, complete=True),
-            s.declare_queryable(k.map, self._on_query, complete=True),
-        ]
-        self.token = s.liveliness().declare_token(k.alive)  # keep referenced: dropping undeclares it
-        if self.record_path:
-            self.recorder = Recorder(self.record_path, {"keys": [k.prefix, k.vehicle]})
+        try:
+            self.inputs = Inputs(self.cfg, self.session, self.engine.sensors)
+            self.outputs = Outputs(self.session, self.cfg.keys, self._fresh)
+            if self.record_path:
+                k = self.cfg.keys
+                self.recorder = Recorder(self.record_path, {"keys": [k.prefix, k.vehicle]})
+        except BaseException:
+            self._close()
+            raise
+        return self
 
-    def _on_query(self, query) -> None:
-        self._queries.append(query)  # answered on the loop
+    async def __aexit__(self, *exc) -> None:
+        try:
+            self._finish()
+        finally:
+            self._close()
 
-    def _publish(self, name: str, msg: dict) -> None:
-        payload = protocol.pack(msg)
-        if name in ("state", "map"):
-            self._latest[name] = payload
-        self.pubs[name].put(payload)
+    # Kept for the tests and tools that look at the inputs directly.
+    @property
+    def imu(self):
+        return None if self.inputs is None else self.inputs.imu
 
-    def _answer_queries(self) -> None:
-        k = self.cfg.keys
-        while self._queries:
-            q = self._queries.popleft()
-            key = str(q.key_expr)
-            name = "state" if key == k.state else "map" if key == k.map else None
-            if name and name not in self._latest:
-                self._latest[name] = protocol.pack(
-                    self.engine.state_message() if name == "state" else self.engine.map_message()
-                )
-            try:
-                if name:
-                    q.reply(getattr(k, name), self._latest[name])
-            finally:
-                q.drop()
+    @property
+    def inbox(self):
+        return None if self.inputs is None else self.inputs.inbox
+
+    def _fresh(self, name: str) -> dict:
+        return self.engine.state_message() if name == "state" else self.engine.map_message()
 
     # --- the tick ----------------------------------------------------------------------------
     def tick(self, now: float) -> None:
-        eng = self.engine
-        self.imu.pump()
-        self.camera.pump()
-        if self._imu_reports_link:
-            st = self.imu.stats()  # a MAVLink link's health becomes the estimator's
+        eng, inputs, outputs = self.engine, self.inputs, self.outputs
+        assert inputs is not None and outputs is not None, "tick() outside `async with service`"
+        inputs.pump()
+        for d in inputs.links:  # a MAVLink link's health becomes the estimator's
+            st = d.stats()
             eng.health.set(Flag.IMU_CLOCK_RATE, bool(st.get("clock_rate_mismatch")))
             eng.health.set(Flag.IMU_LINK_DOWN, st.get("link") == "down")
         # Inputs for at most the tick budget: the rest waits in the inbox (which is bounded and
         # drops the excess), so a flood can slow fusion but never stop publication.
         deadline = time.perf_counter() + self._budget_s
         while time.perf_counter() < deadline:
-            item = self.inbox.pop()
+            item = inputs.pop()
             if item is None:
                 break
             kind, payload = item
-            if kind == "bearings" and self.pan_at is not None:
-                payload = protocol.fill_pan(payload, self.pan_at)  # before recording: replay is exact
             if self.recorder:
                 self.recorder.write(kind, payload)
             eng.ingest(kind, payload, now)
-        self.backlog = len(self.inbox)
-        if self.inbox.counters["dropped_overflow"] > self._dropped_seen:
-            self._dropped_seen = self.inbox.counters["dropped_overflow"]
+        self.backlog = len(inputs)
+        dropped = inputs.inbox.counters["dropped_overflow"]
+        if dropped > self._dropped_seen:
+            self._dropped_seen = dropped
             eng.health.event(Flag.OVERLOAD, eng.filt.t)
         for r in eng.take_results():
-            self._publish("status", protocol.status_message(r.t, r.statuses))
-        self._publish("state", eng.state_message(now))
-        if getattr(self.imu, "odometry_rate_hz", 0) > 0:
-            t, xv, P = eng.last_output  # the estimate just published, not predicted again
-            if t is not None:
-                self.imu.set_estimate(t, xv, P)
+            outputs.publish("status", protocol.status_message(r.t, r.statuses))
+        outputs.publish("state", eng.state_message(now))
+        t, xv, P = eng.last_output  # the estimate just published, not predicted again
+        if t is not None:
+            for sink in inputs.estimate_sinks:
+                sink.set_estimate(t, xv, P)
         # Each output on its own: one that fails is counted and skipped to its next time, and
         # never holds back the others (a failing map once stopped diagnostics and checkpoints).
         if now >= self._next_map:
-            self._next_map = now + 1.0 / self.cfg.section("loop")["map_rate_hz"]
-            self._guarded("map", lambda: self._publish("map", eng.map_message()))
+            self._next_map = now + self._map_period
+            self._guarded("map", lambda: outputs.publish("map", eng.map_message()))
         if now >= self._next_diag:
-            self._next_diag = now + 1.0 / self.cfg.section("loop")["diagnostics_rate_hz"]
-            self._guarded("diagnostics", lambda: self._publish(
+            self._next_diag = now + self._diag_period
+            self._guarded("diagnostics", lambda: outputs.publish(
                 "diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats(), now)))
-        self._guarded("queries", self._answer_queries)
+        self._guarded("queries", outputs.answer_queries)
         if self.checkpointer is not None:
-            self._guarded("checkpoint", lambda: self.checkpointer.maybe_write(now, eng))
+            ckw = self.checkpointer
+            self._guarded("checkpoint", lambda: ckw.maybe_write(now, eng))
 
     def _guarded(self, what: str, fn) -> None:
         try:
@@ -194,71 +168,73 @@ class Service:
         }
 
     def input_stats(self) -> dict:
-        return {self.imu.name: self.imu.stats(), self.camera.name: self.camera.stats(), "inbox": self.inbox.stats()}
+        return {} if self.inputs is None else self.inputs.stats()
 
+    # --- the loop ----------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event | None = None) -> None:
+        async with self:
+            await self._loop(stop)
+
+    async def _loop(self, stop: asyncio.Event | None) -> None:
         loop = asyncio.get_running_loop()
         self.stop_event = stop = stop or asyncio.Event()
-        self._open()
-        period = 1.0 / self.cfg.section("loop")["rate_hz"]
+        period = self._period
         self._t_start = time.monotonic()
         self._next_map = self._next_diag = 0.0
         next_tick = loop.time()
         self.started.set()
-        log.info("bslam running: vehicle %s, imu %s", self.cfg.keys.vehicle, self.imu.name)
-        try:
-            while not stop.is_set():
-                delay = next_tick - loop.time()
-                if delay > 0:
-                    try:
-                        await asyncio.wait_for(stop.wait(), timeout=delay)
-                        break
-                    except asyncio.TimeoutError:
-                        pass
-                now = loop.time()
-                if now - next_tick > period:
-                    # Late by more than a whole period: count it and start afresh from now,
-                    # rather than firing a burst of catch-up ticks.
-                    self.deadline_misses += 1
-                    next_tick = now
-                t0 = time.perf_counter()
-                self._guarded("tick", lambda: self.tick(time.monotonic()))  # a bug never ends the process
-                dt = time.perf_counter() - t0
-                self.max_tick_s = max(self.max_tick_s, dt)
-                self.ticks += 1
-                next_tick += period
-        finally:
-            self._shutdown()
+        log.info("bslam running: vehicle %s, imu %s", self.cfg.keys.vehicle, self.imu.name if self.imu else "?")
+        while not stop.is_set():
+            delay = next_tick - loop.time()
+            if delay > 0:
+                try:
+                    await asyncio.wait_for(stop.wait(), timeout=delay)
+                    break
+                except asyncio.TimeoutError:
+                    pass
+            now = loop.time()
+            if now - next_tick > period:
+                # Late by more than a whole period: count it and start afresh from now,
+                # rather than firing a burst of catch-up ticks.
+                self.deadline_misses += 1
+                next_tick = now
+            t0 = time.perf_counter()
+            self._guarded("tick", lambda: self.tick(time.monotonic()))  # a bug never ends the process
+            dt = time.perf_counter() - t0
+            self.max_tick_s = max(self.max_tick_s, dt)
+            self.ticks += 1
+            next_tick += period
 
-    def _shutdown(self) -> None:
+    def _finish(self) -> None:
+        """Fuse what waits behind the latency horizon and publish it: the last state is the best
+        one, and it is what a replay of the recording ends with; then the last checkpoint."""
+        eng, outputs, now = self.engine, self.outputs, time.monotonic()
         try:
-            if self.session is not None and hasattr(self, "pubs"):
-                # Fuse what waits behind the latency horizon: the last state is the best one,
-                # and it is what a replay of the recording ends with.
-                eng, now = self.engine, time.monotonic()
+            if outputs is not None:
                 self._guarded("finish", eng.finish)
                 eng.take_results()
-                self._guarded("state", lambda: self._publish("state", eng.state_message(now)))
-                self._guarded("map", lambda: self._publish("map", eng.map_message()))
-                self._guarded("diagnostics", lambda: self._publish(
+                self._guarded("state", lambda: outputs.publish("state", eng.state_message(now)))
+                self._guarded("map", lambda: outputs.publish("map", eng.map_message()))
+                self._guarded("diagnostics", lambda: outputs.publish(
                     "diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats(), now)))
         finally:
             if self.checkpointer is not None:  # the last one, after the final fuse
                 try:
-                    self.engine.finish()
-                    self.checkpointer.close(self.engine)
+                    eng.finish()
+                    self.checkpointer.close(eng)
                 except Exception as e:
                     log.error("final checkpoint: %s: %s", type(e).__name__, e)
-            if self.recorder:
-                self.recorder.close()
-            for d in ("imu", "camera"):
-                if hasattr(self, d):
-                    getattr(self, d).close()
-            if hasattr(self, "token"):
-                self.token.undeclare()
-            if self._own_session and self.session is not None:
-                self.session.close()
-            log.info("bslam stopped after %d ticks", self.ticks)
+
+    def _close(self) -> None:
+        if self.recorder:
+            self.recorder.close()
+        if self.inputs is not None:
+            self.inputs.close()
+        if self.outputs is not None:
+            self.outputs.close()
+        if self._own_session and self.session is not None:
+            self.session.close()
+        log.info("bslam stopped after %d ticks", self.ticks)
 
 
 def install_signal_handlers(stop: asyncio.Event) -> None:

@@ -49,6 +49,10 @@ class Keys:
     def _k(self, leaf: str) -> str:
         return f"{self.prefix}/{self.vehicle}/{leaf}"
 
+    def input(self, kind: str) -> str:
+        """The key of a registered input kind (service/sensors.py): ``<prefix>/<vehicle>/<kind>``."""
+        return self._k(kind)
+
     @property
     def imu(self) -> str:
         return self._k("imu")
@@ -178,6 +182,28 @@ def decode_bearings(payload: bytes) -> BearingFrame:
         return BearingFrame(t, pan, tuple((p[0], _number(p[1], f"bearings.obs[{i}]")) for i, p in enumerate(obs)), sigma)
     except SampleError as e:
         raise ProtocolError("bad_value", str(e)) from None
+
+
+def decode_fields(payload: bytes, kind: str, cls, fields: tuple[str, ...], optional: tuple[str, ...] = ()) -> list:
+    """A flat map of numbers ``{"t", field, ...}`` -> ``[cls(t=..., field=...)]``, validated: the
+    decoder of a simple registered kind (service/sensors.py). Unknown keys are ignored (room
+    for later versions); ``optional`` fields may be absent (the sample's default)."""
+    d = _map(unpack(payload), kind)
+    values = {}
+    for name in ("t", *fields, *optional):
+        v = _field(d, name, kind, optional=name in optional)
+        if v is not None:
+            values[name] = _number(v, f"{kind}.{name}")
+    try:
+        return [cls(**values)]
+    except SampleError as e:
+        raise ProtocolError("bad_value", str(e)) from None
+
+
+def encode_fields(samples: list, fields: tuple[str, ...]) -> bytes:
+    """The inverse of ``decode_fields`` for one sample (``None`` fields left out)."""
+    (s,) = samples
+    return pack({name: getattr(s, name) for name in ("t", *fields) if getattr(s, name) is not None})
 
 
 def fill_pan(payload: bytes, pan_at) -> bytes:

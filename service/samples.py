@@ -42,6 +42,15 @@ class ImuSample:
         for name in ("t", "wz", "fx", "fy"):
             object.__setattr__(self, name, _finite(name, getattr(self, name)))
 
+    def out_of_range(self, limits: "Limits") -> str | None:
+        if abs(self.wz) > limits.gyro_max:
+            return "wz"
+        if abs(self.fx) > limits.accel_max:
+            return "fx"
+        if abs(self.fy) > limits.accel_max:
+            return "fy"
+        return None
+
 
 @dataclass(frozen=True, slots=True)
 class BearingFrame:
@@ -91,6 +100,13 @@ class BearingFrame:
             obs.append((int(lid), zf))
         object.__setattr__(self, "obs", tuple(obs))
 
+    def out_of_range(self, limits: "Limits") -> str | None:
+        if abs(self.pan) > limits.pan_max:
+            return "pan"
+        if self.sigma is not None and not (limits.sigma_min <= self.sigma <= limits.sigma_max):
+            return "sigma"
+        return None
+
 
 @dataclass(frozen=True)
 class Limits:
@@ -114,20 +130,10 @@ class Limits:
         if self.sigma_min >= self.sigma_max:
             raise ValueError("limits.sigma_min: must be below sigma_max")
 
-    def check(self, s: "ImuSample | BearingFrame") -> str | None:
-        """The name of the first value out of range, or None."""
+    def check(self, s) -> str | None:
+        """The name of the first value out of range, or None. Each sample type checks its own
+        values (``out_of_range``); the clock is common to all."""
         if abs(s.t) > self.time_max:
             return "t"
-        if isinstance(s, ImuSample):
-            if abs(s.wz) > self.gyro_max:
-                return "wz"
-            if abs(s.fx) > self.accel_max:
-                return "fx"
-            if abs(s.fy) > self.accel_max:
-                return "fy"
-            return None
-        if abs(s.pan) > self.pan_max:
-            return "pan"
-        if s.sigma is not None and not (self.sigma_min <= s.sigma <= self.sigma_max):
-            return "sigma"
-        return None
+        own = getattr(s, "out_of_range", None)
+        return None if own is None else own(self)

@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..samples import BearingFrame, ImuSample, SampleError
+from ..samples import SampleError
 from . import bearing
 from .angles import wrap
+from .bearing_update import BearingUpdate
 from .initializers.base import InitRecord, Initializer, Pending
-from .propagator import Propagator
+from .measurement import MotionModel, UpdateModel
+from .propagator import ImuMotion
 from .state import State, StateError
 from .updater import MeasurementStatus, Row, fuse
 from .vehicle import N_VEHICLE, POSE
@@ -85,11 +87,17 @@ class FrameResult:
 
 
 class EkfSlam:
-    def __init__(self, config: FilterConfig, initializer: Initializer, t0: float | None = None):
+    """``motion``: the propagation input (default the IMU); ``updates``: the update models, one
+    per sample type (default camera bearings). See ``measurement``."""
+
+    def __init__(self, config: FilterConfig, initializer: Initializer, t0: float | None = None,
+                 motion: MotionModel | None = None, updates: list[UpdateModel] | None = None):
         config.validate()
         self.config = config
         self.state = State(config.max_dim, config.x0, np.diag(np.square(config.P0_sigma)))
-        self.propagator = Propagator(config.imu_density)
+        self.motion: MotionModel = motion if motion is not None else ImuMotion(config.imu_density)
+        self.updates: dict[type, UpdateModel] = {
+            m.sample_type: m for m in (updates if updates is not None else [BearingUpdate()])}
         self.initializer = initializer
         self.t = None if t0 is None else float(t0)
         self.landmarks: dict[int, tuple] = {}  # source id -> state key
@@ -99,16 +107,14 @@ class EkfSlam:
         self._prior_xv: np.ndarray | None = None  # vehicle before the last update (FEJ)
 
     # --- prediction ----------------------------------------------------------------------------
-    def predict(self, imu: ImuSample, t_end: float | None = None) -> None:
-        """Predict from ``self.t`` to ``t_end`` (default ``imu.t``) with the sample's inputs.
-
-        The first sample only starts the clock when no ``t0`` was given.
-        """
-        if not isinstance(imu, ImuSample):
-            raise SampleError(f"expected an ImuSample, got {type(imu).__name__}")
-        t_end = imu.t if t_end is None else float(t_end)
-        if not math.isfinite(t_end) or t_end > imu.t + TIME_TOLERANCE:
-            raise TimeError(f"cannot predict past the sample's time {imu.t} (asked {t_end})")
+    def predict(self, sample, t_end: float | None = None) -> None:
+        """Predict from ``self.t`` to ``t_end`` (default ``sample.t``) with the motion input's
+        values. The first sample only starts the clock when no ``t0`` was given."""
+        if not isinstance(sample, self.motion.sample_type):
+            raise SampleError(f"expected a {self.motion.sample_type.__name__}, got {type(sample).__name__}")
+        t_end = sample.t if t_end is None else float(t_end)
+        if not math.isfinite(t_end) or t_end > sample.t + TIME_TOLERANCE:
+            raise TimeError(f"cannot predict past the sample's time {sample.t} (asked {t_end})")
         if self.t is None:
             self.t = t_end
             return
@@ -118,11 +124,12 @@ class EkfSlam:
         if dt <= TIME_TOLERANCE:
             return
         if dt > self.config.max_dt * (1.0 + 1e-9):  # bridged steps may round a hair above
-            raise TimeError(f"IMU interval {dt:.3f} s exceeds max_dt {self.config.max_dt} s")
+            raise TimeError(f"motion interval {dt:.3f} s exceeds max_dt {self.config.max_dt} s")
         st = self.state
         xv0, Pvv0, phi0 = st.x[:N_VEHICLE].copy(), st.P_vehicle.copy(), st._phi
         try:
-            self.propagator.propagate(st, (imu.wz, imu.fx, imu.fy), dt, self._prior_xv)
+            xv_next, X_x, Q = self.motion.propagate(st.x[:N_VEHICLE], sample, dt, self._prior_xv)
+            st.propagate_vehicle(xv_next, X_x, Q)
             ok = np.all(np.isfinite(st.x[:N_VEHICLE])) and np.all(np.isfinite(st.P_vehicle))
         except NUMERICAL_ERRORS:
             ok = False
@@ -131,25 +138,29 @@ class EkfSlam:
             st.P_vehicle[...] = Pvv0
             st._phi = phi0
             self.counters["predict_rolled_back"] += 1
-            raise StateError(f"prediction over {dt:.3f} s with inputs {imu} is not finite: rolled back")
+            raise StateError(f"prediction over {dt:.3f} s with inputs {sample} is not finite: rolled back")
         self._prior_xv = None
         self.t = t_end
 
     # --- update --------------------------------------------------------------------------------
-    def update(self, frame: BearingFrame) -> FrameResult:
-        """Fuse one camera frame taken at the filter's current time, all or nothing."""
-        if not isinstance(frame, BearingFrame):
-            raise SampleError(f"expected a BearingFrame, got {type(frame).__name__}")
-        if self.t is None or abs(frame.t - self.t) > TIME_TOLERANCE:
-            raise TimeError(f"frame at {frame.t} but the filter is at {self.t}: predict to it first")
+    def update(self, sample) -> FrameResult:
+        """Fuse one measurement (a camera frame, ...) taken at the filter's current time, all or
+        nothing, with the update model of its type."""
+        model = self.updates.get(type(sample))
+        if model is None:
+            raise SampleError(f"no update model for a {type(sample).__name__}")
+        if self.t is None or abs(sample.t - self.t) > TIME_TOLERANCE:
+            raise TimeError(f"{type(sample).__name__} at {sample.t} but the filter is at {self.t}: predict to it first")
         saved = self._save()
         try:
-            result = self._update(frame)
+            if self.fej and self._prior_xv is None:
+                self._prior_xv = self.state.x[:N_VEHICLE].copy()
+            result = FrameResult(sample.t, model.update(self, sample))
             self.state.check_health()
         except NUMERICAL_ERRORS as e:
             self._restore(saved)
             self.counters["frames_rolled_back"] += 1
-            raise StateError(f"frame at {frame.t} rolled back: {e}") from None
+            raise StateError(f"{type(sample).__name__} at {sample.t} rolled back: {e}") from None
         self.counters["frames"] += 1
         return result
 
@@ -192,25 +203,6 @@ class EkfSlam:
         self._prior_xv = None
         self.t = t
         self.counters["reanchored"] += 1
-
-    def _update(self, frame: BearingFrame) -> FrameResult:
-        sigma = self.config.sigma_bearing if frame.sigma is None else frame.sigma
-        R = sigma * sigma
-        if self.fej and self._prior_xv is None:
-            self._prior_xv = self.state.x[:N_VEHICLE].copy()
-        rows: list[Row] = []
-        unmapped: list[tuple[int, float]] = []
-        for lid, z in frame.obs:
-            key = self.landmarks.get(lid)
-            if key is None:
-                unmapped.append((lid, z))
-                continue
-            rows.append(self.bearing_row(lid, "landmark", z, frame.pan, R, None, key))
-        result = FrameResult(frame.t)
-        result.statuses += self.fuse(rows)
-        if unmapped:
-            result.statuses += self.initializer.process(self, frame.t, frame.pan, sigma, unmapped)
-        return result
 
     def bearing_row(self, source_id, kind, z, pan, R, clone_key, lm_key) -> Row:
         """The linearized bearing of landmark ``lm_key`` seen from the vehicle (``clone_key``

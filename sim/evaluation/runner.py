@@ -14,7 +14,6 @@ from service.estimator.angles import wrap
 from service.estimator.filter import EkfSlam, FilterConfig
 from service.estimator.initializers import make_initializer
 from service.estimator.sequencer import Sequencer
-from service.samples import ImuSample
 
 from ..simulate import SimRun
 
@@ -58,14 +57,11 @@ def run_filter(run: SimRun, initializer: str, init_params: dict | None = None, *
     xs, Ps, ts, nis = [], [], [], []
     start = time.perf_counter()
     for e in run.events():
-        if isinstance(e, ImuSample):
-            for res in seq.add_imu(e):
-                xs.append(filt.state.x[:5].copy())
-                Ps.append(filt.state.P_vehicle.copy())
-                ts.append(res.t)
-                nis += [s.nis for s in res.statuses if s.kind == "landmark"]
-        else:
-            seq.add_frame(e)
+        for res in seq.add(e):
+            xs.append(filt.state.x[:5].copy())
+            Ps.append(filt.state.P_vehicle.copy())
+            ts.append(res.t)
+            nis += [s.nis for s in res.statuses if s.kind == "landmark"]
     runtime = time.perf_counter() - start
     return FilterTrace(
         name=initializer,

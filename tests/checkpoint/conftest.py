@@ -24,9 +24,9 @@ def make_cfg(initializer="constrained", **sections):
 def feed(filt, seq, events):
     for e in events:
         if isinstance(e, ImuSample):
-            seq.add_imu(e)
+            seq.add_motion(e)
         else:
-            seq.add_frame(e)
+            seq.add_measurement(e)
 
 
 def filter_after(run, seconds, initializer="constrained", **sections):

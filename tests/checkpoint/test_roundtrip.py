@@ -64,7 +64,7 @@ def test_round_trip_is_bit_identical_and_continues_identically(run, tmp_path, in
     from service.estimator.sequencer import Sequencer
 
     seq2 = Sequencer(restored)
-    seq2._frames = list(seq._frames)  # frames waiting for their IMU sample, as the original has
+    seq2._waiting = list(seq._waiting)  # frames waiting for their IMU sample, as the original has
     rest = [e for e in run.events() if e.t > filt.t]
     feed(filt, seq, rest)
     feed(restored, seq2, rest)

@@ -101,11 +101,11 @@ def test_structured_filter_equals_dense_ekf():
     fi = 0
     for s in imu:
         while fi < len(frames) and frames[fi].t <= s.t:
-            seq.add_frame(frames[fi])
+            seq.add_measurement(frames[fi])
             dense.predict(s, frames[fi].t)
             dense.update(frames[fi])
             fi += 1
-        seq.add_imu(s)
+        seq.add_motion(s)
         dense.predict(s, s.t)
     assert fi == len(frames) > 10
     order = [0, 1, 2, 3, 4] + [filt.state.block(("lm", lid)).offset + k for lid in LANDMARKS for k in (0, 1)]
@@ -217,18 +217,15 @@ def rotation_nullspace(xv, landmarks):
 
 
 def test_fej_transition_maps_the_rotation_nullspace_onto_itself():
-    from service.estimator.propagator import Propagator
-    from service.estimator.state import State
+    from service.estimator.propagator import ImuMotion
 
     rng = np.random.default_rng(5)
     prior = rng.normal(size=5) * [1, 2, 2, 10, 10]
     posterior = prior + rng.normal(size=5) * 0.3  # an update moved the estimate
-    state = State(5, posterior, np.eye(5))
-    captured = {}
-    state.propagate_vehicle = lambda x_next, F_x, Q: captured.update(x=x_next, F=F_x)
-    Propagator((0.01, 0.1, 0.1)).propagate(state, (0.3, 0.5, -0.2), 0.01, prior_xv=prior)
+    x_next, X_x, _ = ImuMotion((0.01, 0.1, 0.1)).propagate(posterior, ImuSample(0.01, 0.3, 0.5, -0.2), 0.01,
+                                                            prior_xv=prior)
     np.testing.assert_allclose(
-        captured["F"] @ rotation_nullspace(prior, []), rotation_nullspace(captured["x"], []), atol=1e-12
+        X_x @ rotation_nullspace(prior, []), rotation_nullspace(x_next, []), atol=1e-12
     )
 
 

@@ -30,9 +30,9 @@ def test_state_holds_exactly_the_landmarks_clones_and_features(short_run, name):
     max_clones = 0
     for e in short_run.events():
         if isinstance(e, ImuSample):
-            seq.add_imu(e)
+            seq.add_motion(e)
         else:
-            seq.add_frame(e)
+            seq.add_measurement(e)
         keys = list(filt.state.keys())
         max_clones = max(max_clones, sum(k[0] == "clone" for k in keys))
     sizes = {"lm": 2, "clone": 3, "idp": 4}

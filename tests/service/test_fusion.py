@@ -38,7 +38,7 @@ def test_late_and_out_of_order_frames_give_the_in_order_result(run):
     rng = np.random.default_rng(0)
     delays = rng.uniform(0.0, 0.12, len(run.frames))  # under the 0.15 s latency, shuffles frames
     late, buf = fused(run, arrival_with_delays(run, lambda i: delays[i]))
-    assert sum(buf.rejected.values()) == 0
+    assert run.frames[0].t < run.imu[0].t and buf.rejected == {"frame_before_imu": 1}  # nothing else
     assert len(in_order.landmarks) > 5
     np.testing.assert_array_equal(late.state.x, in_order.state.x)
     np.testing.assert_array_equal(late.state.P, in_order.state.P)
