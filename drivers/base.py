@@ -85,7 +85,7 @@ class Inbox:
         return item
 
     def drain(self, max_records: int | None = None) -> list:
-        out = []
+        out: list = []
         while max_records is None or len(out) < max_records:
             item = self.pop()
             if item is None:

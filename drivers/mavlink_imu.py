@@ -23,6 +23,7 @@ import os
 import socket
 import threading
 import time
+from typing import Any
 from collections import Counter, deque
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink is imported: ODOMETRY is MAVLink 2
@@ -145,11 +146,11 @@ class MavlinkImuDriver:
         self._next_heartbeat = 0.0
         self._next_timesync = 0.0
         self._timesync_sent: dict[int, float] = {}
-        self._estimate = None
+        self._estimate: tuple | None = None
         self._refused = False
         self._rate_logged = False
         self._next_odometry = 0.0
-        self.conn = None
+        self.conn: Any = None  # a pymavlink connection, None while the link is down
         if self.replay:
             self.conn = self._open()
         else:

@@ -489,9 +489,9 @@ def _build(body: dict, cfg):
     filt._prior_xv = prior
     from .estimator.state import StateError
 
-    for key in orphans:
+    for key in orphans:  # only a delayed initializer has clones (checked above)
         st.remove(key)
-        ini._n_clones -= 1
+        ini._n_clones -= 1  # type: ignore[attr-defined]
     if orphans:
         filt.counters["checkpoint_orphan_clones_dropped"] += len(orphans)
     try:

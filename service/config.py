@@ -13,7 +13,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 try:
     import tomllib
@@ -187,16 +187,16 @@ def load(path: str | None = None, env: dict | None = None, overrides: dict | Non
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"config file {path}: {e}") from None
         merge(cfg, data, path)
-    env = os.environ if env is None else env
+    environ: Mapping[str, str] = os.environ if env is None else env
     from_env: dict = {}
     for var, (section, key) in SHORT_ENV.items():
-        if var in env:
-            from_env.setdefault(section, {})[key] = env[var]
+        if var in environ:
+            from_env.setdefault(section, {})[key] = environ[var]
     for section, keys in SCHEMA.items():
         for key in keys:
             var = f"BSLAM_{section.upper()}_{key.upper()}"
-            if var in env:
-                from_env.setdefault(section, {})[key] = env[var]
+            if var in environ:
+                from_env.setdefault(section, {})[key] = environ[var]
     merge(cfg, from_env, "environment", from_text=True)
     if overrides:
         merge(cfg, overrides, "command line", from_text=True)

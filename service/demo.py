@@ -180,7 +180,7 @@ def plot_demo(board: Scoreboard, truth_map, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    files = []
+    files: list = []
     if not board.track:
         return files
     est = np.array([xv for _, xv, _ in board.track])

@@ -9,6 +9,7 @@ import logging
 import math
 import time
 from collections import Counter
+from typing import Any
 
 import numpy as np
 
@@ -63,7 +64,7 @@ class Engine:
         self.relocalized_sigma = h["relocalized_sigma"]
         self.recovery_interval = h["divergence_recovery_interval"]
         self._last_recovery_t: float | None = None
-        self._good = (None, self.filt.snapshot())  # (data time, known-good filter) for repairs
+        self._good: tuple[float | None, Any] = (None, self.filt.snapshot())  # (data time, known-good filter) for repairs
         self._reloc_sigma: float | None = None  # position sigma to get back under, after a reset
         self._sigma_good = self._position_sigma()
         self._resets_seen = 0
@@ -71,7 +72,7 @@ class Engine:
         self.received: Counter[str] = Counter()
         self.recoveries: Counter[str] = Counter()
         self.state_seq = 0
-        self.last_output = (None, None, None)
+        self.last_output: tuple[float | None, Any, Any] = (None, None, None)
         self.map_seq = 0
         self.logger = RateLimitedLog(loop["log_interval"] if log_interval is None else log_interval)
         self._results: list = []

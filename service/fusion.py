@@ -198,6 +198,7 @@ class FusionBuffer:
         self._resume = None if t is None else (float(t), on_reanchor)
 
     def _resume_reanchor(self, s) -> None:
+        assert self._resume is not None
         (t_ck, callback), self._resume = self._resume, None
         gap = s.t - t_ck if s.t > t_ck else self.gap_model.unknown_gap
         before = vehicle.position_sigma(self.filt.state.P_vehicle)

@@ -35,7 +35,7 @@ EVENTS = (Flag.IMU_GAP_BRIDGED | Flag.CLOCK_JUMP | Flag.NUMERICAL_FAULT | Flag.F
 
 
 def names(word: int) -> list[str]:
-    return [f.name.lower() for f in Flag if word & f]
+    return [str(f.name).lower() for f in Flag if word & f]
 
 
 class Health:
@@ -53,7 +53,7 @@ class Health:
     # --- events and conditions ---------------------------------------------------------------
     def event(self, flag: Flag, t: float | None) -> None:
         self._events[flag] = None if t is None else float(t)
-        name = flag.name.lower()
+        name = str(flag.name).lower()
         self.counts[name] = self.counts.get(name, 0) + 1
 
     def set(self, flag: Flag, on: bool) -> None:
@@ -116,7 +116,7 @@ class InnovationMonitor:
 
     def __init__(self, window: int = 40, min_count: int = 20, max_rejected: float = 0.5,
                  patience: int = 3):
-        self.window = deque(maxlen=window)
+        self.window: deque[bool] = deque(maxlen=window)
         self.min_count = min_count
         self.max_rejected = max_rejected
         self.patience = patience  # consecutive failing frames before a recovery

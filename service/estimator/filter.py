@@ -11,6 +11,7 @@ import copy
 import math
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -107,7 +108,7 @@ class EkfSlam:
         self._prior_xv: np.ndarray | None = None  # vehicle before the last update (FEJ)
 
     # --- prediction ----------------------------------------------------------------------------
-    def predict(self, sample, t_end: float | None = None) -> None:
+    def predict(self, sample: Any, t_end: float | None = None) -> None:
         """Predict from ``self.t`` to ``t_end`` (default ``sample.t``) with the motion input's
         values. The first sample only starts the clock when no ``t0`` was given."""
         if not isinstance(sample, self.motion.sample_type):
@@ -130,7 +131,7 @@ class EkfSlam:
         try:
             xv_next, X_x, Q = self.motion.propagate(st.x[:N_VEHICLE], sample, dt, self._prior_xv)
             st.propagate_vehicle(xv_next, X_x, Q)
-            ok = np.all(np.isfinite(st.x[:N_VEHICLE])) and np.all(np.isfinite(st.P_vehicle))
+            ok = bool(np.all(np.isfinite(st.x[:N_VEHICLE])) and np.all(np.isfinite(st.P_vehicle)))
         except NUMERICAL_ERRORS:
             ok = False
         if not ok:
@@ -143,7 +144,7 @@ class EkfSlam:
         self.t = t_end
 
     # --- update --------------------------------------------------------------------------------
-    def update(self, sample) -> FrameResult:
+    def update(self, sample: Any) -> FrameResult:
         """Fuse one measurement (a camera frame, ...) taken at the filter's current time, all or
         nothing, with the update model of its type."""
         model = self.updates.get(type(sample))
@@ -232,7 +233,7 @@ class EkfSlam:
         return src[list(POSE)].copy()
 
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
-        statuses = fuse(self.state, rows, self.config.gate, self.t)
+        statuses = fuse(self.state, rows, self.config.gate, math.nan if self.t is None else self.t)
         for s in statuses:
             self.counters["fused" if s.fused else f"rejected_{s.reason}"] += 1
         return statuses

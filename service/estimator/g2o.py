@@ -107,7 +107,7 @@ def parse_g2o(lines: Iterable[str], source: str = "<g2o>") -> G2oGraph:
             values = numbers(tokens[3:])
             info = np.zeros((3, 3))
             info[np.triu_indices(3)] = values[3:]
-            info = info + np.triu(info, 1).T
+            info += np.triu(info, 1).T
             if np.any(np.linalg.eigvalsh(info) <= 0.0):
                 raise G2oError(f"{where}: EDGE_SE2: information matrix is not positive definite")
             graph.odometry.append(SE2Edge(i, j, values[:3], info, n))
@@ -123,11 +123,11 @@ def parse_g2o(lines: Iterable[str], source: str = "<g2o>") -> G2oGraph:
         for v in (e.i, e.j):
             if v not in graph.poses:
                 raise G2oError(f"{source}:{e.line}: EDGE_SE2: {v} is not a declared VERTEX_SE2")
-    for e in graph.bearings:
-        if e.pose not in graph.poses:
-            raise G2oError(f"{source}:{e.line}: EDGE_BEARING_SE2_XY: {e.pose} is not a declared VERTEX_SE2")
-        if e.landmark in graph.poses:  # undeclared landmarks are fine: they get triangulated
-            raise G2oError(f"{source}:{e.line}: EDGE_BEARING_SE2_XY: {e.landmark} is a pose, not a landmark")
+    for b in graph.bearings:
+        if b.pose not in graph.poses:
+            raise G2oError(f"{source}:{b.line}: EDGE_BEARING_SE2_XY: {b.pose} is not a declared VERTEX_SE2")
+        if b.landmark in graph.poses:  # undeclared landmarks are fine: they get triangulated
+            raise G2oError(f"{source}:{b.line}: EDGE_BEARING_SE2_XY: {b.landmark} is a pose, not a landmark")
     for vid, n in fix_lines:
         if vid not in graph.poses:
             raise G2oError(f"{source}:{n}: FIX: {vid} is not a declared VERTEX_SE2")
@@ -214,7 +214,7 @@ class G2oProblem:
         # Bearings: r = sqrt(info) wrap(z - h), h from the shared camera model with no pan.
         nb = len(self._bz)
         h = np.empty(nb)
-        B = np.empty((nb, 5)) if jacobian else None  # dh/d[x, y, theta, xl, yl]
+        B = np.empty((nb if jacobian else 0, 5))  # dh/d[x, y, theta, xl, yl]
         for n, (p, lm) in enumerate(zip(self._bp, self._bl)):
             px, py, th = poses[p]
             if jacobian:

@@ -27,7 +27,8 @@ class MotionModel(Protocol):
     """A propagation input: moves the vehicle state ``x_v`` over ``dt`` with a sample's values
     (held over the interval that ends at the sample's time)."""
 
-    sample_type: type
+    @property
+    def sample_type(self) -> type[Any]: ...
 
     def propagate(self, xv: np.ndarray, sample: Any, dt: float,
                   prior_xv: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -39,7 +40,8 @@ class MotionModel(Protocol):
 class UpdateModel(Protocol):
     """A measurement fused at its own time (the filter is predicted to it first)."""
 
-    sample_type: type
+    @property
+    def sample_type(self) -> type[Any]: ...
 
     def update(self, filt: "EkfSlam", sample: Any) -> list["MeasurementStatus"]:
         """Build the rows, fuse them through ``filt.fuse`` (gated, one status per row). Called

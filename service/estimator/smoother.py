@@ -245,8 +245,8 @@ class SmootherProblem:
         lms = L[self._b_lm]
         nb = len(self._b_z)
         h = np.empty(nb)
-        B_pose = np.empty((nb, 3)) if jacobian else None
-        B_l = np.empty((nb, 2)) if jacobian else None
+        B_pose = np.empty((nb if jacobian else 0, 3))
+        B_l = np.empty((nb if jacobian else 0, 2))
         for n, (pose, lm, pan) in enumerate(zip(poses.tolist(), lms.tolist(), self._b_pan)):
             if jacobian:
                 h[n], B_pose[n], B_l[n] = bearing.predict(pose, lm, pan)

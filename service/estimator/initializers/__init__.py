@@ -18,16 +18,14 @@ NAMES = (*_DELAYED, "inverse-depth")
 
 def make_initializer(name: str, **params) -> Initializer:
     """An initializer by name, with parameter overrides (unknown names and keys raise)."""
-    if name in _DELAYED:
-        cls, params_cls = _DELAYED[name], DelayedParams
-    elif name == "inverse-depth":
-        cls, params_cls = InverseDepthInitializer, InverseDepthParams
-    else:
-        raise ValueError(f"unknown initializer {name!r}: choose one of {', '.join(NAMES)}")
     try:
-        return cls(params_cls(**params))
+        if name in _DELAYED:
+            return _DELAYED[name](DelayedParams(**params))
+        if name == "inverse-depth":
+            return InverseDepthInitializer(InverseDepthParams(**params))
     except TypeError as e:
         raise ValueError(f"initializer {name!r}: {e}") from None
+    raise ValueError(f"unknown initializer {name!r}: choose one of {', '.join(NAMES)}")
 
 
 __all__ = ["InitRecord", "Initializer", "Pending", "make_initializer", "NAMES"]

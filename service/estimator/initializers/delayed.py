@@ -224,6 +224,7 @@ class DelayedInitializer(Initializer):
         most clones (more than ``holding + 1``, and more than two) gives up its least useful
         sighting. Without this, a few ids seen on parallel rays (a hostile or a distant
         source) hold the whole budget and no other landmark can start."""
+        assert self.max_clones is not None, "set by process() before any clone is made"
         if self._n_clones < self.max_clones:
             return True
         others = [c for c in self.candidates.values() if c is not asking]
