@@ -8,6 +8,7 @@ A bad value fails at start with a message naming the key and the reason.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -22,12 +23,19 @@ except ModuleNotFoundError:  # Python 3.10
 
 from .estimator.filter import FilterConfig
 from .estimator.initializers import NAMES, make_initializer
+from .estimator.initializers.delayed import DelayedParams
+from .estimator.initializers.inverse_depth import InverseDepthParams
+from .fusion import GapModel
+from .samples import Limits
 from .protocol import Keys, check_key_part
 
 
 class ConfigError(ValueError):
     pass
 
+
+# Defaults live with the code that uses them; this schema gives each its unit and meaning.
+_F, _L, _G, _D, _I = FilterConfig(), Limits(), GapModel(), DelayedParams(), InverseDepthParams()
 
 # section -> key -> (default, unit, meaning)
 SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
@@ -52,12 +60,12 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "inbox_max_records": (20000, "", "input records held between ticks; beyond, new records are dropped and counted"),
     },
     "limits": {
-        "gyro_max": (35.0, "rad/s", "gyro full scale: a larger |wz| is rejected (out_of_range)"),
-        "accel_max": (160.0, "m/s^2", "accelerometer full scale: a larger |fx| or |fy| is rejected"),
-        "pan_max": (2.0 * math.pi, "rad", "largest |pan| accepted"),
-        "sigma_min": (1.7e-5, "rad", "smallest bearing sigma accepted in a frame"),
-        "sigma_max": (0.52, "rad", "largest bearing sigma accepted in a frame"),
-        "time_max": (1e10, "s", "largest |t| accepted"),
+        "gyro_max": (_L.gyro_max, "rad/s", "gyro full scale: a larger |wz| is rejected (out_of_range)"),
+        "accel_max": (_L.accel_max, "m/s^2", "accelerometer full scale: a larger |fx| or |fy| is rejected"),
+        "pan_max": (_L.pan_max, "rad", "largest |pan| accepted"),
+        "sigma_min": (_L.sigma_min, "rad", "smallest bearing sigma accepted in a frame"),
+        "sigma_max": (_L.sigma_max, "rad", "largest bearing sigma accepted in a frame"),
+        "time_max": (_L.time_max, "s", "largest |t| accepted"),
     },
     "health": {
         "imu_timeout": (0.5, "s", "no IMU accepted this long (wall clock): status stale"),
@@ -65,10 +73,10 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "hold": (5.0, "s", "an event flag stays raised this long (data time)"),
         "rejoin_after": (10, "", "consecutive IMU samples on a new clock before the filter re-anchors to it"),
         "min_frame_interval": (0.02, "s", "a frame this close to an accepted one is a duplicate or a flood (rejected): cameras here run at 5-20 Hz"),
-        "gap_yaw_rate": (0.1, "rad/s", "unknown yaw rate assumed during an IMU outage (1 sigma)"),
-        "gap_accel": (0.5, "m/s^2", "unknown acceleration assumed during an IMU outage (1 sigma)"),
-        "gap_max_speed": (10.0, "m/s", "cap on the velocity sigma grown by an outage"),
-        "unknown_gap": (10.0, "s", "outage assumed when a clock jump hides its length"),
+        "gap_yaw_rate": (_G.yaw_rate, "rad/s", "unknown yaw rate assumed during an IMU outage (1 sigma)"),
+        "gap_accel": (_G.accel, "m/s^2", "unknown acceleration assumed during an IMU outage (1 sigma)"),
+        "gap_max_speed": (_G.max_speed, "m/s", "cap on the velocity sigma grown by an outage"),
+        "unknown_gap": (_G.unknown_gap, "s", "outage assumed when a clock jump hides its length"),
         "snapshot_interval": (5.0, "s", "a known-good copy of the filter is kept this often (data time) for repairs"),
         "relocalized_sigma": (2.0, "m", "after a reset, relocalized once the position sigma is under this (or back near its value before)"),
         "divergence_recovery_interval": (30.0, "s", "at most one divergence recovery this often (data time)"),
@@ -94,17 +102,17 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "gimbal_pan": (False, "", "frames without a pan get the gimbal's (GIMBAL_DEVICE_ATTITUDE_STATUS), interpolated"),
     },
     "filter": {
-        "gyro_density": (0.002, "rad/s/sqrt(Hz)", "gyro white-noise density"),
-        "accel_density": (0.01, "m/s^2/sqrt(Hz)", "accelerometer white-noise density"),
-        "sigma_bearing": (math.radians(1.0), "rad", "bearing noise when a frame gives no sigma"),
-        "gate": (6.63, "", "NIS gate per bearing (chi-square(1) 99%)"),
-        "max_landmarks": (1000, "", "map size the state is preallocated for"),
-        "max_clones": (96, "", "pose clones held by a delayed initializer at once"),
-        "max_dt": (0.5, "s", "longest IMU interval integrated in one step"),
-        "jacobians": ("fej", "", "fej (first-estimates) or standard"),
+        "gyro_density": (_F.imu_density[0], "rad/s/sqrt(Hz)", "gyro white-noise density"),
+        "accel_density": (_F.imu_density[1], "m/s^2/sqrt(Hz)", "accelerometer white-noise density"),
+        "sigma_bearing": (_F.sigma_bearing, "rad", "bearing noise when a frame gives no sigma"),
+        "gate": (_F.gate, "", "NIS gate per bearing (chi-square(1) 99%)"),
+        "max_landmarks": (_F.max_landmarks, "", "map size the state is preallocated for"),
+        "max_clones": (_F.max_clones, "", "pose clones held by a delayed initializer at once"),
+        "max_dt": (_F.max_dt, "s", "longest IMU interval integrated in one step"),
+        "jacobians": (_F.jacobians, "", "fej (first-estimates) or standard"),
         "motion": ("imu", "", "the propagation input: a registered motion source (imu; see service/sensors.py)"),
-        "x0": ([0.0, 0.0, 0.0, 0.0, 0.0], "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),
-        "sigma0": ([math.radians(0.1), 0.01, 0.01, 0.01, 0.01], "same", "initial standard deviations"),
+        "x0": (list(_F.x0), "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),
+        "sigma0": (list(_F.P0_sigma), "same", "initial standard deviations"),
     },
     "checkpoint": {
         "path": ("", "", "checkpoint file of the filter (the map), for bslam run --resume; empty: off (docs/checkpoint.md)"),
@@ -112,7 +120,23 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
     },
     "initializer": {
         "name": ("constrained", "", "constrained, parallax-threshold, first-pair or inverse-depth"),
-        "params": ({}, "", "overrides of the initializer's parameters (see docs/estimator.md)"),
+        # The delayed initializers (constrained, parallax-threshold, first-pair): docs/method.md.
+        "alpha_min": (_D.alpha_min, "rad", "delayed: least parallax of a pair (and pi - alpha_min the most)"),
+        "kappa": (_D.kappa, "", "delayed: the parallax must exceed kappa of its own standard deviations"),
+        "r_min": (_D.r_min, "m", "delayed: both ranges along the pair's rays at least this"),
+        "r_max": (_D.r_max, "m", "delayed: both ranges along the pair's rays at most this"),
+        "rel_sigma_max": (_D.rel_sigma_max, "", "constrained: initialize once the best pair's sqrt(trace Sigma) is under this fraction of its range"),
+        "rel_sigma_max_forced": (_D.rel_sigma_max_forced, "", "constrained: the looser bound when a candidate must be decided (lost, too old, buffer full)"),
+        "min_store_parallax": (_D.min_store_parallax, "rad", "delayed: a sighting is stored (cloned) once its ray turned this much from the last stored one"),
+        "max_sightings": (_D.max_sightings, "", "delayed: sightings stored per candidate, at most"),
+        "lost_timeout": (_D.lost_timeout, "s", "delayed: a candidate not seen this long is decided now"),
+        "max_wait": (_D.max_wait, "s", "delayed: a candidate older than this is decided now"),
+        "hopeless_after": (_D.hopeless_after, "", "delayed: sightings after which a candidate with no admissible pair may be evicted when the clone budget is full"),
+        # Inverse depth (Civera): docs/method.md.
+        "rho0": (_I.rho0, "1/m", "inverse-depth: initial inverse depth of a feature"),
+        "sigma_rho": (_I.sigma_rho, "1/m", "inverse-depth: its standard deviation"),
+        "linearity_threshold": (_I.linearity_threshold, "", "inverse-depth: convert to a point once the linearity index is under this"),
+        "params": ({}, "", "legacy: overrides of the keys above as one table (they win over them)"),
     },
 }
 
@@ -234,7 +258,6 @@ class ServiceConfig:
         for k in ("inbox_max_bytes", "inbox_max_records"):
             if lp[k] < 1:
                 raise ConfigError(f"loop.{k}: must be >= 1, got {lp[k]}")
-        from .samples import Limits
 
         try:
             Limits(**cfg["limits"])
@@ -279,9 +302,9 @@ class ServiceConfig:
         if ini["name"] not in NAMES:
             raise ConfigError(f"initializer.name: unknown {ini['name']!r}; choose one of {', '.join(NAMES)}")
         try:
-            make_initializer(ini["name"], **ini["params"])
+            make_initializer(**initializer_args(ini))
         except ValueError as e:
-            raise ConfigError(f"initializer.params: {e}") from None
+            raise ConfigError(f"initializer: {e}") from None
         return cls(cfg, keys, fc)
 
     def section(self, name: str) -> dict:
@@ -292,7 +315,15 @@ class ServiceConfig:
         return self.raw["filter"]["motion"]
 
     def make_initializer(self):
-        return make_initializer(self.raw["initializer"]["name"], **self.raw["initializer"]["params"])
+        return make_initializer(**initializer_args(self.raw["initializer"]))
+
+
+def initializer_args(section: dict) -> dict:
+    """The ``initializer`` section as ``make_initializer`` arguments: the chosen initializer's
+    own keys, then the legacy ``params`` table over them."""
+    fields = InverseDepthParams if section["name"] == "inverse-depth" else DelayedParams
+    args = {f.name: section[f.name] for f in dataclasses.fields(fields)}
+    return {"name": section["name"], **args, **section["params"]}
 
 
 def _toml_value(v) -> str:
