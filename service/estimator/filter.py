@@ -11,15 +11,17 @@ import copy
 import math
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from ..samples import BearingFrame, ImuSample, OdometrySample, SampleError
-from . import bearing, body_velocity, ranging
+from ..samples import SampleError
+from . import bearing
 from .angles import wrap
+from .bearing_update import BearingUpdate
 from .initializers.base import InitRecord, Initializer, Pending
-from .odometry import OdometryPropagator
-from .propagator import Propagator
+from .measurement import MotionModel, UpdateModel
+from .propagator import ImuMotion
 from .state import State, StateError
 from .updater import MeasurementStatus, Row, fuse
 from .vehicle import N_VEHICLE, POSE
@@ -50,10 +52,6 @@ class FilterConfig:
     #: vehicle at its prior), which keep the unobservable global heading unobservable;
     #: "standard": every Jacobian at the latest estimate, the textbook EKF.
     jacobians: str = "fej"
-    #: Odometry noise densities, when odometry is the motion input: forward speed (m/s/sqrt(Hz)),
-    #: yaw rate (rad/s/sqrt(Hz)) and the lateral slip of a non-slipping vehicle (m/s/sqrt(Hz)).
-    odometry_density: tuple[float, float, float] = (0.02, 0.02, 0.005)
-    sigma_range: float = 0.1  # m, used for a frame's ranges
 
     def validate(self) -> None:
         def positive(name, seq):
@@ -68,10 +66,6 @@ class FilterConfig:
         if not 1e-4 <= self.max_dt <= 10.0:
             raise ValueError(f"max_dt: must be in [1e-4, 10] s, got {self.max_dt}")
         positive("P0_sigma", self.P0_sigma)
-        positive("odometry_density", self.odometry_density)
-        positive("sigma_range", [self.sigma_range])
-        if len(self.odometry_density) != 3:
-            raise ValueError("odometry_density needs 3 values")
         if len(self.imu_density) != 3 or len(self.x0) != 5 or len(self.P0_sigma) != 5:
             raise ValueError("imu_density needs 3 values, x0 and P0_sigma 5")
         if not np.all(np.isfinite(self.x0)):
@@ -94,12 +88,17 @@ class FrameResult:
 
 
 class EkfSlam:
-    def __init__(self, config: FilterConfig, initializer: Initializer, t0: float | None = None):
+    """``motion``: the propagation input (default the IMU); ``updates``: the update models, one
+    per sample type (default camera bearings). See ``measurement``."""
+
+    def __init__(self, config: FilterConfig, initializer: Initializer, t0: float | None = None,
+                 motion: MotionModel | None = None, updates: list[UpdateModel] | None = None):
         config.validate()
         self.config = config
         self.state = State(config.max_dim, config.x0, np.diag(np.square(config.P0_sigma)))
-        self.propagator = Propagator(config.imu_density)
-        self.odometry_propagator = OdometryPropagator(config.odometry_density)
+        self.motion: MotionModel = motion if motion is not None else ImuMotion(config.imu_density)
+        self.updates: dict[type, UpdateModel] = {
+            m.sample_type: m for m in (updates if updates is not None else [BearingUpdate()])}
         self.initializer = initializer
         self.t = None if t0 is None else float(t0)
         self.landmarks: dict[int, tuple] = {}  # source id -> state key
@@ -109,23 +108,11 @@ class EkfSlam:
         self._prior_xv: np.ndarray | None = None  # vehicle before the last update (FEJ)
 
     # --- prediction ----------------------------------------------------------------------------
-    def predict(self, imu: ImuSample, t_end: float | None = None) -> None:
-        """Predict from ``self.t`` to ``t_end`` (default ``imu.t``) with the sample's inputs.
-
-        The first sample only starts the clock when no ``t0`` was given.
-        """
-        if not isinstance(imu, ImuSample):
-            raise SampleError(f"expected an ImuSample, got {type(imu).__name__}")
-        self._predict(self.propagator, imu, (imu.wz, imu.fx, imu.fy), t_end)
-
-    def predict_odometry(self, odo: OdometrySample, t_end: float | None = None) -> None:
-        """``predict`` with odometry as the motion input (``odometry.py``): a wheeled robot
-        with no IMU. The same transaction, time rules and first-estimates handling."""
-        if not isinstance(odo, OdometrySample):
-            raise SampleError(f"expected an OdometrySample, got {type(odo).__name__}")
-        self._predict(self.odometry_propagator, odo, (odo.v, odo.w, 0.0), t_end)
-
-    def _predict(self, propagator, sample, u, t_end: float | None) -> None:
+    def predict(self, sample: Any, t_end: float | None = None) -> None:
+        """Predict from ``self.t`` to ``t_end`` (default ``sample.t``) with the motion input's
+        values. The first sample only starts the clock when no ``t0`` was given."""
+        if not isinstance(sample, self.motion.sample_type):
+            raise SampleError(f"expected a {self.motion.sample_type.__name__}, got {type(sample).__name__}")
         t_end = sample.t if t_end is None else float(t_end)
         if not math.isfinite(t_end) or t_end > sample.t + TIME_TOLERANCE:
             raise TimeError(f"cannot predict past the sample's time {sample.t} (asked {t_end})")
@@ -142,8 +129,9 @@ class EkfSlam:
         st = self.state
         xv0, Pvv0, phi0 = st.x[:N_VEHICLE].copy(), st.P_vehicle.copy(), st._phi
         try:
-            propagator.propagate(st, u, dt, self._prior_xv)
-            ok = np.all(np.isfinite(st.x[:N_VEHICLE])) and np.all(np.isfinite(st.P_vehicle))
+            xv_next, X_x, Q = self.motion.propagate(st.x[:N_VEHICLE], sample, dt, self._prior_xv)
+            st.propagate_vehicle(xv_next, X_x, Q)
+            ok = bool(np.all(np.isfinite(st.x[:N_VEHICLE])) and np.all(np.isfinite(st.P_vehicle)))
         except NUMERICAL_ERRORS:
             ok = False
         if not ok:
@@ -156,20 +144,24 @@ class EkfSlam:
         self.t = t_end
 
     # --- update --------------------------------------------------------------------------------
-    def update(self, frame: BearingFrame) -> FrameResult:
-        """Fuse one camera frame taken at the filter's current time, all or nothing."""
-        if not isinstance(frame, BearingFrame):
-            raise SampleError(f"expected a BearingFrame, got {type(frame).__name__}")
-        if self.t is None or abs(frame.t - self.t) > TIME_TOLERANCE:
-            raise TimeError(f"frame at {frame.t} but the filter is at {self.t}: predict to it first")
+    def update(self, sample: Any) -> FrameResult:
+        """Fuse one measurement (a camera frame, ...) taken at the filter's current time, all or
+        nothing, with the update model of its type."""
+        model = self.updates.get(type(sample))
+        if model is None:
+            raise SampleError(f"no update model for a {type(sample).__name__}")
+        if self.t is None or abs(sample.t - self.t) > TIME_TOLERANCE:
+            raise TimeError(f"{type(sample).__name__} at {sample.t} but the filter is at {self.t}: predict to it first")
         saved = self._save()
         try:
-            result = self._update(frame)
+            if self.fej and self._prior_xv is None:
+                self._prior_xv = self.state.x[:N_VEHICLE].copy()
+            result = FrameResult(sample.t, model.update(self, sample))
             self.state.check_health()
         except NUMERICAL_ERRORS as e:
             self._restore(saved)
             self.counters["frames_rolled_back"] += 1
-            raise StateError(f"frame at {frame.t} rolled back: {e}") from None
+            raise StateError(f"{type(sample).__name__} at {sample.t} rolled back: {e}") from None
         self.counters["frames"] += 1
         return result
 
@@ -213,30 +205,6 @@ class EkfSlam:
         self.t = t
         self.counters["reanchored"] += 1
 
-    def _update(self, frame: BearingFrame) -> FrameResult:
-        sigma = self.config.sigma_bearing if frame.sigma is None else frame.sigma
-        R = sigma * sigma
-        if self.fej and self._prior_xv is None:
-            self._prior_xv = self.state.x[:N_VEHICLE].copy()
-        rows: list[Row] = []
-        unmapped: list[tuple[int, float]] = []
-        ranges = dict(frame.ranges)
-        for lid, z in frame.obs:
-            key = self.landmarks.get(lid)
-            if key is None:
-                unmapped.append((lid, z))
-                continue
-            rows.append(self.bearing_row(lid, "landmark", z, frame.pan, R, None, key))
-            if lid in ranges:
-                rows.append(self.range_row(lid, ranges[lid], key))
-        result = FrameResult(frame.t)
-        result.statuses += self.fuse(rows)
-        if ranges:
-            unmapped = self._initialize_from_ranges(frame, sigma, ranges, unmapped, result)
-        if unmapped:
-            result.statuses += self.initializer.process(self, frame.t, frame.pan, sigma, unmapped)
-        return result
-
     def bearing_row(self, source_id, kind, z, pan, R, clone_key, lm_key) -> Row:
         """The linearized bearing of landmark ``lm_key`` seen from the vehicle (``clone_key``
         None) or from a pose clone. The innovation is at the latest estimate; with FEJ the
@@ -259,67 +227,11 @@ class EkfSlam:
         idx = np.array([*pose_idx, lm_off, lm_off + 1])
         return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
 
-    def range_row(self, source_id, r: float, lm_key) -> Row:
-        """The linearized range of landmark ``lm_key`` from the vehicle (innovation at the
-        latest estimate, Jacobian at the first estimates with FEJ, as ``bearing_row``)."""
-        st = self.state
-        pose = st.x[list(POSE)]
-        pose_lin = self._prior_xv[list(POSE)] if self.fej and self._prior_xv is not None else pose
-        lm_off = st.block(lm_key).offset
-        r_hat = ranging.predict(pose, st.mean(lm_key), jacobians=False)
-        lm_lin = st.first_estimate(lm_key) if self.fej else st.mean(lm_key)
-        _, Z_pose, Z_l = ranging.predict(pose_lin, lm_lin)
-        idx = np.array([*POSE, lm_off, lm_off + 1])
-        return Row(source_id, "range", idx, np.concatenate([Z_pose, Z_l]), r - r_hat,
-                   self.config.sigma_range**2)
-
-    def _initialize_from_ranges(self, frame, sigma, ranges, unmapped, result):
-        """A new landmark seen with a range is placed at once from its range and bearing (the
-        exact Jacobians carry its correlation with the pose); one already being initialized
-        from bearings stays with the initializer. Returns the bearings left for it."""
-        left = []
-        for lid, z in unmapped:
-            if lid not in ranges or self.initializer.owns(lid):
-                left.append((lid, z))
-                continue
-            if len(self.landmarks) >= self.config.max_landmarks:
-                self.counters["map_full"] += 1
-                continue
-            pose = self.state.x[list(POSE)]
-            point, L_pose, L_z = ranging.from_range_bearing(pose, frame.pan, z, ranges[lid])
-            noise = L_z @ np.diag([sigma**2, self.config.sigma_range**2]) @ L_z.T
-            key = ("lm", lid)
-            # The first estimate of the pose's Jacobian is the current pose (FEJ keeps it).
-            self.state.augment(key, point, list(POSE), L_pose, noise)
-            self.add_landmark(lid, InitRecord(
-                source_id=lid, t=self.t, first_t=self.t, sightings=1, parallax=float("nan"),
-                point_from_pair=point.copy(), point=point.copy(),
-                cov=self.state.cov(key).copy(), method="range-bearing", trigger="range"), key)
-            self.counters["initialized_from_range"] += 1
-        return left
-
-    def update_body_velocity(self, t: float, forward: float, sigma_forward: float,
-                             sigma_lateral: float) -> list[MeasurementStatus]:
-        """Fuse a measured forward speed and the non-slip zero lateral speed
-        (``body_velocity.py``) at the filter's current time, all or nothing."""
-        for name, v in (("forward", forward), ("sigma_forward", sigma_forward), ("sigma_lateral", sigma_lateral)):
-            if not math.isfinite(v) or (name != "forward" and v <= 0.0):
-                raise SampleError(f"{name}: must be finite{'' if name == 'forward' else ' and > 0'}, got {v}")
-        if self.t is None or abs(t - self.t) > TIME_TOLERANCE:
-            raise TimeError(f"velocity at {t} but the filter is at {self.t}: predict to it first")
-        saved = self._save()
-        try:
-            if self.fej and self._prior_xv is None:
-                self._prior_xv = self.state.x[:N_VEHICLE].copy()
-            xv = self.state.x[:N_VEHICLE]
-            lin = self._prior_xv if self.fej else None
-            statuses = self.fuse(body_velocity.rows(xv, forward, sigma_forward, sigma_lateral, lin))
-            self.state.check_health()
-        except NUMERICAL_ERRORS as e:
-            self._restore(saved)
-            self.counters["velocity_rolled_back"] += 1
-            raise StateError(f"velocity at {t} rolled back: {e}") from None
-        return statuses
+    def vehicle_linearization_point(self) -> np.ndarray:
+        """Where an update model linearizes the vehicle: its prior (the estimate before this
+        update's first correction) with FEJ, else the latest estimate. A copy."""
+        src = self._prior_xv if self.fej and self._prior_xv is not None else self.state.x
+        return src[:N_VEHICLE].copy()
 
     def pose_first_estimate(self) -> np.ndarray:
         """The vehicle pose a new clone should keep as its first estimate."""
@@ -327,7 +239,7 @@ class EkfSlam:
         return src[list(POSE)].copy()
 
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
-        statuses = fuse(self.state, rows, self.config.gate, self.t)
+        statuses = fuse(self.state, rows, self.config.gate, math.nan if self.t is None else self.t)
         for s in statuses:
             self.counters["fused" if s.fused else f"rejected_{s.reason}"] += 1
         return statuses

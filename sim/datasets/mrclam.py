@@ -20,8 +20,10 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
+from service.estimator.bearing_update import BearingUpdate
 from service.estimator.filter import EkfSlam, FilterConfig, TimeError
 from service.estimator.initializers import make_initializer
+from service.estimator.odometry import OdometryMotion
 from service.estimator.state import StateError
 from service.samples import BearingFrame, OdometrySample
 
@@ -236,8 +238,6 @@ class RunResult:
 def run(ds: Dataset, rc: RunConfig, progress=None) -> RunResult:
     cfg = FilterConfig(
         sigma_bearing=rc.sigma_bearing,
-        sigma_range=rc.sigma_range,
-        odometry_density=tuple(rc.odometry_density),
         jacobians=rc.jacobians,
         max_dt=MAX_STEP,
         # The robot's starting frame is the map's frame: it starts at the origin, known.
@@ -247,7 +247,8 @@ def run(ds: Dataset, rc: RunConfig, progress=None) -> RunResult:
     init = make_initializer(rc.initializer, **params)
     if hasattr(init, "score_frame"):
         init.score_frame = rc.score_frame
-    filt = EkfSlam(cfg, init)
+    filt = EkfSlam(cfg, init, motion=OdometryMotion(rc.odometry_density, rc.odometry_scale),
+                   updates=[BearingUpdate(rc.sigma_range)])
     counters: Counter = Counter(ds.counters)
     odo = ds.odometry
     t0 = float(odo[0, 0])
@@ -263,8 +264,7 @@ def run(ds: Dataset, rc: RunConfig, progress=None) -> RunResult:
         t_end = float(odo[i + 1, 0])
         if t_end > t_stop:
             break
-        v, w = rc.odometry_scale[0] * float(odo[i, 1]), rc.odometry_scale[1] * float(odo[i, 2])
-        sample = OdometrySample(t_end, v, w)
+        sample = OdometrySample(t_end, float(odo[i, 1]), float(odo[i, 2]))
         while k < len(fr) and fr[k].t <= t_end:
             _step(filt, sample, fr[k].t, counters)
             try:
@@ -286,9 +286,9 @@ def _step(filt: EkfSlam, sample: OdometrySample, t_end: float, counters: Counter
     """Predict to ``t_end`` in steps of at most MAX_STEP (a gap holds the last command)."""
     while t_end - filt.t > MAX_STEP:
         counters["odometry_gap_split"] += 1
-        filt.predict_odometry(replace(sample, t=filt.t + MAX_STEP))
+        filt.predict(replace(sample, t=filt.t + MAX_STEP))
     try:
-        filt.predict_odometry(sample, t_end=t_end)
+        filt.predict(sample, t_end=t_end)
     except TimeError:
         counters["odometry_time_error"] += 1
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from service.estimator import body_velocity, odometry, ranging
+from service.estimator.bearing_update import BearingUpdate
 from service.estimator.filter import EkfSlam, FilterConfig
 from service.estimator.initializers import make_initializer
 from service.estimator.state import StateError
@@ -21,9 +22,9 @@ def test_odometry_jacobians(trial):
     xv = RNG.normal(size=5) * [2, 1, 1, 10, 10]
     u = RNG.normal(size=3) * [0.5, 0.5, 0.05]
     dt = RNG.uniform(0.001, 0.5)
-    _, F_x, F_u = odometry.propagate(xv, u, dt)
-    np.testing.assert_allclose(F_x, jacobian(lambda s: odometry.propagate(s, u, dt, False), xv), atol=1e-8)
-    np.testing.assert_allclose(F_u, jacobian(lambda v: odometry.propagate(xv, v, dt, False), u), atol=1e-8)
+    _, X_x, X_u = odometry.propagate(xv, u, dt)
+    np.testing.assert_allclose(X_x, jacobian(lambda s: odometry.propagate(s, u, dt, False), xv), atol=1e-8)
+    np.testing.assert_allclose(X_u, jacobian(lambda v: odometry.propagate(xv, v, dt, False), u), atol=1e-8)
 
 
 def test_odometry_integrates_a_circle_and_sets_the_velocity():
@@ -36,15 +37,17 @@ def test_odometry_integrates_a_circle_and_sets_the_velocity():
     assert xv[1:3] == pytest.approx([v * math.cos(xv[0]), v * math.sin(xv[0])])
 
 
-def _filter(**kw):
+def _filter(density=odometry.DEFAULT_DENSITY, sigma_range=0.15, updates=None, **kw):
+    """A filter driven by odometry, with camera bearings (and ranges) as its update."""
     cfg = FilterConfig(**kw)
-    return EkfSlam(cfg, make_initializer("inverse-depth"), t0=0.0)
+    return EkfSlam(cfg, make_initializer("inverse-depth"), t0=0.0, motion=odometry.OdometryMotion(density),
+                   updates=updates or [BearingUpdate(sigma_range)])
 
 
 def test_odometry_prediction_grows_covariance_as_a_density_and_stays_positive_definite():
-    f = _filter(odometry_density=(0.05, 0.02, 0.01))
+    f = _filter(density=(0.05, 0.02, 0.01))
     for k in range(1, 101):  # 10 s straight ahead at 0.1 m/s
-        f.predict_odometry(OdometrySample(0.1 * k, 0.1, 0.0))
+        f.predict(OdometrySample(0.1 * k, 0.1, 0.0))
     P = f.vehicle_cov
     np.linalg.cholesky(P)
     # Along-track position variance grows by density_v^2 per second (plus the initial 1e-4).
@@ -52,34 +55,34 @@ def test_odometry_prediction_grows_covariance_as_a_density_and_stays_positive_de
     # Splitting the same motion into finer steps adds the same pose covariance. (The velocity
     # states are set from the held input, whose white noise averaged over dt has variance
     # density^2 / dt: they are as noisy as the last sample, by construction.)
-    g = _filter(odometry_density=(0.05, 0.02, 0.01))
+    g = _filter(density=(0.05, 0.02, 0.01))
     for k in range(1, 1001):
-        g.predict_odometry(OdometrySample(0.01 * k, 0.1, 0.0))
+        g.predict(OdometrySample(0.01 * k, 0.1, 0.0))
     pose = np.ix_([0, 3, 4], [0, 3, 4])
     np.testing.assert_allclose(g.vehicle_cov[pose], P[pose], rtol=0.02, atol=1e-9)
 
 
 def test_odometry_fej_transition_maps_the_world_rotation_onto_itself():
     # F N_k = N_{k+1} for N = [1, J v, J p] (docs/estimator.md#first-estimates-jacobians-default).
-    prop = odometry.OdometryPropagator((0.05, 0.02, 0.01))
-    f = _filter()
-    f.state.x[:5] = [0.3, 0.1, 0.05, 1.0, 2.0]
+    motion = odometry.OdometryMotion((0.05, 0.02, 0.01))
+    xv = np.array([0.3, 0.1, 0.05, 1.0, 2.0])
     prior = np.array([0.29, 0.1, 0.04, 0.98, 2.01])
-    xv_next, F_x, _ = odometry.propagate(f.state.x[:5].copy(), (0.2, 0.1, 0.0), 0.1)
-    d = xv_next[3:5] - prior[3:5]
-    F_x[3:5, 0] = [-d[1], d[0]]
+    xv_next, X_x, Q = motion.propagate(xv, OdometrySample(0.1, 0.2, 0.1), 0.1, prior)
     N = np.array([1.0, -prior[2], prior[1], -prior[4], prior[3]])
     N_next = np.array([1.0, -xv_next[2], xv_next[1], -xv_next[4], xv_next[3]])
-    np.testing.assert_allclose(F_x @ N, N_next, atol=1e-12)
-    assert prop.density.shape == (3,)
+    np.testing.assert_allclose(X_x @ N, N_next, atol=1e-12)
+    np.linalg.cholesky(Q[np.ix_([0, 3, 4], [0, 3, 4])])
+    with pytest.raises(ValueError):
+        odometry.OdometryMotion((0.05, 0.0, 0.01))
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the deliberate overflow
 def test_a_failed_odometry_prediction_rolls_back():
     f = _filter()
-    f.predict_odometry(OdometrySample(0.1, 0.1, 0.0))
+    f.predict(OdometrySample(0.1, 0.1, 0.0))
     before = (f.t, f.vehicle.copy(), f.vehicle_cov.copy())
     with pytest.raises(StateError):
-        f.predict_odometry(OdometrySample(0.2, 1e308, 1e308))
+        f.predict(OdometrySample(0.2, 1e308, 1e308))
     assert f.t == before[0]
     np.testing.assert_array_equal(f.vehicle, before[1])
     np.testing.assert_array_equal(f.vehicle_cov, before[2])
@@ -105,17 +108,18 @@ def test_body_velocity_jacobians_and_rotation_invariance(trial):
     np.testing.assert_allclose(Z_x @ N, 0.0, atol=1e-12)
 
 
-def test_body_velocity_update_corrects_speed_and_is_transactional():
-    f = _filter(P0_sigma=(0.01, 0.5, 0.5, 0.01, 0.01))
-    statuses = f.update_body_velocity(0.0, 1.0, 0.05, 0.02)
+def test_body_velocity_update_corrects_speed_beside_an_imu():
+    from service.estimator.propagator import ImuMotion
+
+    cfg = FilterConfig(P0_sigma=(0.01, 0.5, 0.5, 0.01, 0.01))
+    f = EkfSlam(cfg, make_initializer("inverse-depth"), t0=0.0, motion=ImuMotion(cfg.imu_density),
+                updates=[BearingUpdate(), body_velocity.BodyVelocityUpdate(0.05, 0.02)])
+    statuses = f.update(OdometrySample(0.0, 1.0, 0.3)).statuses
     assert [s.kind for s in statuses] == ["speed", "lateral"] and all(s.fused for s in statuses)
     assert f.vehicle[1] == pytest.approx(1.0, abs=0.02) and abs(f.vehicle[2]) < 0.02
-    before = f.vehicle.copy()
-    with pytest.raises(SampleError):
-        f.update_body_velocity(0.0, float("inf"), 0.05, 0.02)
-    with pytest.raises(SampleError):
-        f.update_body_velocity(0.0, 1.0, 0.0, 0.02)
-    np.testing.assert_array_equal(f.vehicle, before)
+    assert f.vehicle_cov[1, 1] < 0.05**2 and f.vehicle_cov[2, 2] < 0.02**2 * 1.01
+    with pytest.raises(ValueError):
+        body_velocity.BodyVelocityUpdate(0.0, 0.02)
 
 
 @pytest.mark.parametrize("trial", range(5))
@@ -142,7 +146,7 @@ def test_range_bearing_inversion_and_its_jacobians(trial):
 
 
 def test_a_range_places_a_new_landmark_at_once_and_then_is_fused():
-    f = _filter(sigma_bearing=0.01, sigma_range=0.05)
+    f = _filter(sigma_range=0.05, sigma_bearing=0.01)
     truth = np.array([3.0, 1.0])
     z = math.atan2(1.0, 3.0)
     r = float(np.hypot(*truth))
@@ -151,7 +155,7 @@ def test_a_range_places_a_new_landmark_at_once_and_then_is_fused():
     np.testing.assert_allclose(f.landmark_estimates()[7][0], truth, atol=1e-9)
     P0 = f.landmark_estimates()[7][1].copy()
     for k in range(1, 11):
-        f.predict_odometry(OdometrySample(0.1 * k, 0.5, 0.0))
+        f.predict(OdometrySample(0.1 * k, 0.5, 0.0))
     res = f.update(BearingFrame(1.0, 0.0, ((7, math.atan2(1.0, 2.5)),), None, ((7, math.hypot(2.5, 1.0)),)))
     assert [s.kind for s in res.statuses] == ["landmark", "range"] and all(s.fused for s in res.statuses)
     assert np.trace(f.landmark_estimates()[7][1]) < np.trace(P0)
