@@ -19,36 +19,63 @@ from service.estimator.initializers import NAMES  # noqa: E402
 from sim.datasets import mrclam, plots  # noqa: E402
 
 
+def markdown(rows: list[dict]) -> str:
+    """The table of docs/real-data.md."""
+    def f(x, fmt="{:.3f}"):
+        return "-" if x is None else fmt.format(x)
+
+    out = ["| robot | run | mapped of 15 | map RMSE (m) | median (m) | max (m) | map NEES | NIS mean | NIS within 95% | gated | with the features left at the end: mapped, RMSE, median (m) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        s, nis = r["score"], r["score"]["nis"]
+        run = "range + bearing (yardstick)" if r["with_range"] else r["initializer"] + (
+            ", standard Jacobians" if r.get("jacobians") == "standard" else "")
+        end = s.get("with_features_at_end")
+        out.append(" | ".join([
+            f"| {r['robot']}", run, str(s["mapped"]), f(s.get("rmse")), f(s.get("median")), f(s.get("max")),
+            f(s.get("map_nees"), "{:.2f}"), f(nis.get("mean"), "{:.2f}"), f(nis.get("within_95"), "{:.2f}"),
+            f(nis.get("gated"), "{:.3f}"),
+            "-" if not end else f"{end['mapped']}, {end['rmse']:.3f}, {end['median']:.3f} |"]) + ("" if end else " |"))
+    return "\n".join(out)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("dir")
     ap.add_argument("--robots", default="1,2")
     ap.add_argument("--json", required=True)
     ap.add_argument("--figures", help="directory for mrclam_*.png")
+    ap.add_argument("--markdown", action="store_true", help="only print the table of an existing --json")
     args = ap.parse_args()
+    if args.markdown:
+        print(markdown(json.loads(Path(args.json).read_text())["runs"]))
+        return 0
     rows = []
     for robot in [int(r) for r in args.robots.split(",")]:
         ds = mrclam.load(args.dir, robot)
         # With range every new landmark is placed from its first range and bearing: the
         # initializer never acts, so one range-bearing run per robot is the yardstick.
-        for init, with_range in [*((n, False) for n in NAMES), ("constrained", True)]:
-            rc = mrclam.RunConfig(initializer=init, with_range=with_range)
+        runs = [*((n, False, "fej") for n in NAMES), ("inverse-depth", False, "standard"), ("constrained", True, "fej")]
+        for init, with_range, jacobians in runs:
+            rc = mrclam.RunConfig(initializer=init, with_range=with_range, jacobians=jacobians)
             t = time.perf_counter()
             rr = mrclam.run(ds, rc)
             res = mrclam.result_json(ds, rc, rr)
             res.pop("trajectory")
             res["seconds"] = round(time.perf_counter() - t, 1)
+            res["jacobians"] = jacobians
             rows.append(res)
             print(mrclam.format_score(res), flush=True)
-            if args.figures and (init == "inverse-depth" or with_range):
+            if args.figures and jacobians == "fej" and (init == "inverse-depth" or with_range):
                 stem = f"{args.figures}/mrclam_r{robot}_{'range' if with_range else init}"
                 full = mrclam.result_json(ds, rc, rr)
                 plots.map_plot(full, ds.survey, f"{stem}_map.png")
                 plots.innovation_plot(rr, ds, f"{stem}_innovations.png")
-    bo = [r["score"].get("rmse", float("inf")) for r in rows if not r["with_range"]]
+    bo = [r["score"].get("rmse", float("inf")) for r in rows if not r["with_range"] and r["jacobians"] == "fej"]
     summary = {"bearings_only_median_rmse": statistics.median(bo), "bearings_only_max_rmse": max(bo),
-               "all_15_mapped": all(r["score"]["mapped"] == 15 for r in rows if not r["with_range"])}
+               "all_15_mapped": all(r["score"]["mapped"] == 15 for r in rows if not r["with_range"] and r["jacobians"] == "fej")}
     print(json.dumps(summary))
+    print(markdown(rows))
     Path(args.json).write_text(json.dumps({"command": " ".join(sys.argv), "runs": rows, "summary": summary}, indent=1))
     return 0
 

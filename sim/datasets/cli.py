@@ -15,6 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="constrained, parallax-threshold, first-pair, inverse-depth")
     m.add_argument("--with-range", action="store_true", help="fuse the ranges too (the yardstick)")
     m.add_argument("--duration", type=float, help="use only this many seconds from the start")
+    m.add_argument("--range-for", type=float, metavar="S",
+                   help="a diagnostic: fuse the ranges during the first S seconds only, bearings only afterwards")
     m.add_argument("--jacobians", choices=("fej", "standard"), default="fej")
     m.add_argument("--estimate-noise", action="store_true",
                    help="estimate the noise (maximum likelihood of the range-bearing filter's innovations) and print it")
@@ -34,7 +36,7 @@ def main(args) -> int:
     if ds.survey_note:
         print(f"note: {ds.survey_note}", file=sys.stderr)
     rc = mrclam.RunConfig(initializer=args.initializer, with_range=args.with_range,
-                          duration=args.duration, jacobians=args.jacobians)
+                          duration=args.duration, jacobians=args.jacobians, range_for=args.range_for)
     if args.estimate_noise:
         best, _ = mrclam.estimate_noise(ds, rc, log=lambda s: print(s, file=sys.stderr))
         rho = mrclam.innovation_correlation(mrclam.run(ds, best).statuses)

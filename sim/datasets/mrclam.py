@@ -37,15 +37,15 @@ FRAME_WINDOW = 0.0025  # s
 #: relative to what every robot observes (docs/real-data.md#the-survey). Identified by value.
 DATASET1_SWAP = {11: (3.15071999, 2.38294871), 17: (0.03596156, -2.84396626)}
 
-#: Noise estimated from the data (docs/real-data.md#noise): the bearing standard deviation and
-#: the odometry densities (forward speed m/s/sqrt(Hz), yaw rate rad/s/sqrt(Hz), lateral slip),
-#: and the range standard deviation for the yardstick.
-SIGMA_BEARING = 0.025
-SIGMA_RANGE = 0.15
-ODOMETRY_DENSITY = (0.047, 0.053, 0.01)
-#: The robots travel and turn less than commanded: true = scale x commanded (forward speed, yaw
-#: rate), calibrated on the range-bearing runs of robots 1 and 2 (docs/real-data.md#noise).
-ODOMETRY_SCALE = (0.925, 0.92)
+#: Noise and calibration estimated from the data, the mean of robots 1 and 2
+#: (docs/real-data.md#noise-and-calibration-from-the-data): the bearing standard deviation (the
+#: white-noise equivalent of the correlated errors), the range's, the odometry densities
+#: (forward speed m/s/sqrt(Hz), yaw rate rad/s/sqrt(Hz), lateral slip m/s/sqrt(Hz)) and the
+#: odometry scale (the robots travel and turn less than commanded: true = scale x commanded).
+SIGMA_BEARING = 0.02
+SIGMA_RANGE = 0.13
+ODOMETRY_DENSITY = (0.056, 0.063, 0.01)
+ODOMETRY_SCALE = (0.95, 0.90)
 #: The longest motion interval predicted in one step; longer gaps (the files have up to ~1 s)
 #: are split so the command is held over them.
 MAX_STEP = 0.5
@@ -222,8 +222,10 @@ class RunConfig:
     odometry_density: tuple[float, float, float] = ODOMETRY_DENSITY
     odometry_scale: tuple[float, float] = ODOMETRY_SCALE
     jacobians: str = "fej"
-    score_frame: str = "camera"  # the delayed initializers' pair score (DelayedInitializer)
     duration: float | None = None  # s of data from the first odometry record, None = all
+    #: s: fuse the ranges during the first this many seconds only (a diagnostic: the map's
+    #: first landmarks and the heading anchored by ranges, bearings only afterwards).
+    range_for: float | None = None
     initializer_params: dict | None = None  # None: INITIALIZER_PARAMS for the initializer
 
 
@@ -245,8 +247,6 @@ def run(ds: Dataset, rc: RunConfig, progress=None) -> RunResult:
     )
     params = initializer_params(rc.initializer) if rc.initializer_params is None else rc.initializer_params
     init = make_initializer(rc.initializer, **params)
-    if hasattr(init, "score_frame"):
-        init.score_frame = rc.score_frame
     filt = EkfSlam(cfg, init, motion=OdometryMotion(rc.odometry_density, rc.odometry_scale),
                    updates=[BearingUpdate(rc.sigma_range)])
     counters: Counter = Counter(ds.counters)
@@ -255,7 +255,9 @@ def run(ds: Dataset, rc: RunConfig, progress=None) -> RunResult:
     t_stop = math.inf if rc.duration is None else t0 + rc.duration
     meas = ds.measurements[(ds.measurements[:, 0] >= t0) & (ds.measurements[:, 0] <= min(t_stop, odo[-1, 0]))]
     counters["measurement_outside_odometry"] += int(len(ds.measurements) - len(meas))
-    fr = frames(meas, rc.with_range, counters)
+    fr = frames(meas, rc.with_range or rc.range_for is not None, counters)
+    if rc.range_for is not None and not rc.with_range:
+        fr = [f if f.t <= t0 + rc.range_for else replace(f, ranges=()) for f in fr]
     filt.t = t0
     traj, statuses = [], []
     k = 0

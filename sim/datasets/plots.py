@@ -79,8 +79,11 @@ def innovation_plot(rr, ds, path: str) -> None:
         ax.plot(t[fused], nu[fused] * scale, ".", ms=1.5, color="tab:blue", label="fused")
         ax.plot(t[~fused], nu[~fused] * scale, ".", ms=1.5, color="tab:red", label="gated out")
         order = np.argsort(t)
-        ax.plot(t[order], 3 * sd[order] * scale, "-", color="0.4", lw=0.5, label="+-3 sigma")
-        ax.plot(t[order], -3 * sd[order] * scale, "-", color="0.4", lw=0.5)
+        ts, band = t[order], 3 * sd[order] * scale
+        gap = np.flatnonzero(np.diff(ts) > 2.0) + 1  # no line across a stretch with no sighting
+        ts, band = np.insert(ts, gap, np.nan), np.insert(band, gap, np.nan)
+        ax.plot(ts, band, "-", color="0.4", lw=0.5, label="+-3 sigma")
+        ax.plot(ts, -band, "-", color="0.4", lw=0.5)
         lim = 6 * np.median(sd) * scale * 3
         ax.set_ylim(-lim, lim)
         ax.set_ylabel(f"{'bearing' if kind == 'landmark' else 'range'} innovation [{unit}]")

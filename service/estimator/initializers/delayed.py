@@ -127,13 +127,7 @@ class DelayedInitializer(Initializer):
     """The shared machinery; subclasses set ``name`` and override the policy hooks."""
 
     stores_sightings = True
-    trigger = "threshold"
-    #: Where a pair's score is measured: "navigation" (the point relative to the newer camera's
-    #: position, in the navigation frame: the newer camera's heading uncertainty counts) or
-    #: "camera" (in the newer camera's own frame: a heading error common to every pair does not
-    #: count, as the position error does not). "camera" matters where heading drifts by tens of
-    #: degrees before anything is mapped (wheel odometry, docs/real-data.md).
-    score_frame = "navigation"  # what a choice made at a sighting is called in the init records
+    trigger = "threshold"  # what a choice made at a sighting is called in the init records
 
     def __init__(self, params: DelayedParams | None = None, max_clones: int | None = None):
         super().__init__()
@@ -311,10 +305,6 @@ class DelayedInitializer(Initializer):
         cov = G_x @ P6 @ G_x.T + noise
         G_rel = G_x.copy()
         G_rel[:, 4:6] -= np.eye(2)  # d(L - p_b)
-        if self.score_frame == "camera":
-            # Rotating the newer camera by dpsi moves the point in its frame by -J (L - p_b) dpsi.
-            rel = ix.point - x[list(ib[1:])]
-            G_rel[:, 3] -= np.array([-rel[1], rel[0]])
         cov_relative = G_rel @ P6 @ G_rel.T + noise
         var_alpha = P6[0, 0] + P6[3, 3] - 2.0 * P6[0, 3] + a.sigma**2 + b.sigma**2
         return PairEstimate(
