@@ -630,7 +630,8 @@ def minimize(records, recovery_start, category, deadline: float):
 
 def save_recording(path: Path, records) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    rec = recording.Recorder(path, {"fuzz": True})
+    eng = new_engine()
+    rec = recording.Recorder(path, protocol.Keys(), eng.cfg.raw, "fuzz")
     for k, p, *_ in records:
         rec.write(k, p)
     rec.close()
@@ -689,7 +690,7 @@ def fuzz_engine(stats: Stats, r: random.Random, n_messages: int, outdir: Path, m
         if minimize_budget > 0 and minimized[res.category] <= 2:  # the first two of each kind
             small, small_start = minimize(records, rec_start, res.category, time.monotonic() + minimize_budget)
             again = run_session(small, small_start)
-            name = f"engine-{res.category}-{seed}.bslam"
+            name = f"engine-{res.category}-{seed}.mcap"
             save_recording(outdir / name, small)
             repro.update({"minimized_records": len(small), "minimized_recovery_start": small_start,
                           "recording": str((outdir / name).relative_to(ROOT) if outdir.is_relative_to(ROOT) else outdir / name),

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
+from .buildinfo import package_version
+
 FORMAT = "bslam-checkpoint"
 VERSION = 1
 #: Block kinds and their sizes, as the state and the initializers name them:
@@ -40,15 +42,6 @@ _COUNT_REPR = re.compile(r"^count\((-?\d+)\)$")
 
 class CheckpointError(ValueError):
     """A checkpoint cannot be written or is not a valid, compatible checkpoint (says why)."""
-
-
-def package_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("bearing-slam")
-    except Exception:  # not installed (a source tree): still a valid checkpoint
-        return "unknown"
 
 
 # --- encoding --------------------------------------------------------------------------------

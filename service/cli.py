@@ -1,4 +1,4 @@
-"""The ``bslam`` command: run | sim | echo | record | replay | demo | config | health | eval."""
+"""The ``bslam`` command: run | sim | echo | record | replay | convert | demo | config | health | eval."""
 from __future__ import annotations
 
 import argparse
@@ -34,13 +34,17 @@ def _overrides(args) -> dict:
     put("loop", "latency", None if args.latency is None else str(args.latency))
     put("initializer", "name", args.initializer)
     put("checkpoint", "path", getattr(args, "checkpoint", None))
-    for item in args.set or []:
+    _put_sets(o, args.set)
+    return o
+
+
+def _put_sets(o: dict, items) -> None:
+    for item in items or []:
         key, sep, value = item.partition("=")
         section, dot, name = key.partition(".")
         if not sep or not dot:
             raise SystemExit(f"--set {item!r}: expected SECTION.KEY=VALUE")
         o.setdefault(section, {})[name] = value
-    return o
 
 
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
@@ -61,16 +65,48 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--latency", type=float, help="bearing latency accepted (s)")
     p.add_argument("--initializer", help="constrained, parallax-threshold, first-pair, inverse-depth")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="any configuration key")
-    p.add_argument("--record", metavar="FILE", help="record every input to FILE while running")
+    p.add_argument("--record", metavar="FILE.mcap", help="record every input and output, and the configuration, to FILE (MCAP, docs/recording.md)")
 
 
-def _load_config(args):
+def _load_config(args, base: dict | None = None):
     from .config import ConfigError, load
 
     try:
-        return load(args.config, overrides=_overrides(args))
+        return load(args.config, overrides=_overrides(args), base=base)
     except ConfigError as e:
         raise SystemExit(f"bslam: configuration error: {e}") from None
+
+
+def _config_flags(p: argparse.ArgumentParser) -> None:
+    """The configuration flags of a tool that stores a configuration (record, convert)."""
+    p.add_argument("--config", help="TOML configuration file")
+    p.add_argument("--initializer", help="constrained, parallax-threshold, first-pair, inverse-depth")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="any configuration key")
+
+
+def _stored_config(args, keys=None):
+    """The configuration a recording tool stores: defaults < file < environment < flags."""
+    from .config import ConfigError, load
+
+    over: dict = {}
+    if keys is not None:
+        over["zenoh"] = {"prefix": keys.prefix, "vehicle": keys.vehicle}
+    if args.initializer:
+        over.setdefault("initializer", {})["name"] = args.initializer
+    _put_sets(over, args.set)
+    try:
+        return load(args.config, overrides=over)
+    except ConfigError as e:
+        raise SystemExit(f"bslam: configuration error: {e}") from None
+
+
+def _need_mcap() -> None:
+    try:
+        import mcap  # noqa: F401
+    except ImportError:
+        from .recording import INSTALL_HINT
+
+        raise SystemExit(f"bslam: {INSTALL_HINT}") from None
 
 
 def _resume(cfg, wanted: bool):
@@ -175,15 +211,24 @@ def main(argv: list[str] | None = None) -> int:
     p_echo.add_argument("--count", type=int)
     p_echo.add_argument("--raw", action="store_true", help="the message only, without its key")
 
-    p_rec = sub.add_parser("record", help="record every input on the wire")
-    p_rec.add_argument("file")
+    p_rec = sub.add_parser("record", help="record every input and output on the wire (MCAP)")
+    p_rec.add_argument("file", metavar="FILE.mcap")
     _add_tool_flags(p_rec)
     p_rec.add_argument("--duration", type=float)
+    _config_flags(p_rec)  # the configuration a replay of it runs with (stored in the file)
 
-    p_rep = sub.add_parser("replay", help="run the estimator on a recording")
+    p_rep = sub.add_parser("replay", help="run the estimator on a recording (MCAP or the old format), with the recorded configuration")
     p_rep.add_argument("file")
     _add_run_flags(p_rep)
-    p_rep.add_argument("--out", help="write every output message (msgpack stream) to this file")
+    p_rep.add_argument("--out", help="write the state after every input and the final map (msgpack stream) to this file")
+    p_rep.add_argument("--golden-out", metavar="FILE.json", help="write the replay's summary, every number exact (docs/recording.md)")
+    p_rep.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                       help="progress bar on stderr (default: on a terminal; needs tqdm)")
+
+    p_conv = sub.add_parser("convert", help="convert an old-format recording to MCAP")
+    p_conv.add_argument("old")
+    p_conv.add_argument("new", metavar="NEW.mcap")
+    _config_flags(p_conv)  # the configuration it was recorded with, if known (the old format has none)
 
     p_demo = sub.add_parser("demo", help="service + simulator + live view, then plots")
     p_demo.add_argument("--scenario", default="webmap")
@@ -215,6 +260,8 @@ def main(argv: list[str] | None = None) -> int:
 
         from .loop import Service, install_signal_handlers
 
+        if args.record:
+            _need_mcap()
         cfg = _load_config(args)
         cfg, resume = _resume(cfg, args.resume)
 
@@ -240,15 +287,31 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "record":
         from .tools import record
 
-        return record(args.file, _keys(args), _tool_zenoh(args), args.duration)
+        _need_mcap()
+        keys = _keys(args)
+        return record(args.file, keys, _tool_zenoh(args), args.duration, _stored_config(args, keys))
     if args.command == "replay":
-        from .tools import replay
+        from .tools import recorded_config, replay
 
-        result = replay(args.file, _load_config(args), args.out)
+        try:
+            base = recorded_config(args.file)  # flags, environment and file override it, with a warning each
+            result = replay(args.file, _load_config(args, base), args.out, args.progress, args.golden_out)
+        except (OSError, ValueError, RuntimeError) as e:
+            raise SystemExit(f"bslam: replay: {e}") from None
         s = result["state"]
         print(json.dumps({"inputs": result["inputs"], "t": s["t"], "x": s["x"], "y": s["y"], "psi": s["psi"],
-                          "landmarks": len(result["map"]["landmarks"]), "rejected": result["rejected"]}))
+                          "landmarks": len(result["map"]["landmarks"]), "rejected": result["rejected"],
+                          "initializer": result["initializer"]}))
         return 0
+    if args.command == "convert":
+        from .tools import convert
+
+        _need_mcap()
+        given = args.config or args.initializer or args.set
+        try:
+            return convert(args.old, args.new, _stored_config(args) if given else None)
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"bslam: convert: {e}") from None
     if args.command == "demo":
         from .demo import run_demo
 

@@ -172,8 +172,10 @@ def merge(cfg: dict, updates: dict, origin: str, from_text: bool = False) -> Non
             cfg[section][key] = _coerce(section, key, value, from_text)
 
 
-def load(path: str | None = None, env: dict | None = None, overrides: dict | None = None) -> "ServiceConfig":
-    cfg = defaults()
+def load(path: str | None = None, env: dict | None = None, overrides: dict | None = None,
+         base: dict | None = None) -> "ServiceConfig":
+    """``base`` (default: the embedded defaults) < file < environment < ``overrides``."""
+    cfg = defaults() if base is None else json.loads(json.dumps(base))
     if path:
         try:
             data = tomllib.loads(Path(path).read_text())
@@ -200,6 +202,42 @@ def load(path: str | None = None, env: dict | None = None, overrides: dict | Non
     if overrides:
         merge(cfg, overrides, "command line", from_text=True)
     return ServiceConfig.from_dict(cfg)
+
+
+def adopt(recorded: dict) -> tuple[dict, list[str]]:
+    """A configuration written by some version (a recording's): the keys this version knows
+    take the recorded values, the others their defaults. Returns it with a note per key that
+    is ignored (unknown here, or of the wrong type) or missing (its default used)."""
+    cfg, notes = defaults(), []
+    for section, table in recorded.items():
+        if section not in SCHEMA or not isinstance(table, dict):
+            notes.append(f"{section}: recorded section unknown to this version, ignored")
+            continue
+        for key, value in table.items():
+            if key not in SCHEMA[section]:
+                notes.append(f"{section}.{key}: recorded key unknown to this version, ignored")
+                continue
+            try:
+                cfg[section][key] = _coerce(section, key, value)
+            except ConfigError as e:
+                notes.append(f"{e}: recorded value ignored, default {cfg[section][key]!r} used")
+    for section, keys in SCHEMA.items():
+        for key in keys:
+            if not isinstance(recorded.get(section), dict) or key not in recorded[section]:
+                notes.append(f"{section}.{key}: not in the recording, default {cfg[section][key]!r} used")
+    return cfg, notes
+
+
+def differences(a: dict, b: dict) -> list[tuple[str, Any, Any]]:
+    """``(section.key, a's value, b's value)`` for every key whose values differ."""
+    out = []
+    for section in sorted(set(a) | set(b)):
+        ta, tb = a.get(section) or {}, b.get(section) or {}
+        for key in sorted(set(ta) | set(tb)):
+            va, vb = ta.get(key), tb.get(key)
+            if va != vb or type(va) is not type(vb):
+                out.append((f"{section}.{key}", va, vb))
+    return out
 
 
 @dataclass

@@ -62,6 +62,7 @@ class Service:
         self.session = session
         self.record_path = record_path
         self.recorder: Recorder | None = None
+        self._resumed = resume is not None  # a recording of this run cannot be replayed from empty
         self.ticks = 0
         self.deadline_misses = 0
         self.max_tick_s = 0.0
@@ -92,14 +93,15 @@ class Service:
         use_gimbal = self.cfg.section("imu")["source"] == "mavlink" and self.cfg.section("mavlink")["gimbal_pan"]
         self.pan_at = self.imu.pan.at if use_gimbal else None
         self._imu_reports_link = self.cfg.section("imu")["source"] == "mavlink"
-        self.pubs = {name: s.declare_publisher(getattr(k, name)) for name in ("state", "map", "diagnostics", "status")}
+        self.pubs = {name: s.declare_publisher(k.topic(name)) for name in protocol.OUTPUTS}
         self.queryables = [
             s.declare_queryable(k.state, self._on_query, complete=True),
             s.declare_queryable(k.map, self._on_query, complete=True),
         ]
         self.token = s.liveliness().declare_token(k.alive)  # keep referenced: dropping undeclares it
-        if self.record_path:
-            self.recorder = Recorder(self.record_path, {"keys": [k.prefix, k.vehicle]})
+        if self.record_path:  # inputs as taken from the inbox, and every output published
+            self.recorder = Recorder(self.record_path, k, self.cfg.raw, "service",
+                                     {"resumed_from_checkpoint": self._resumed})
 
     def _on_query(self, query) -> None:
         self._queries.append(query)  # answered on the loop
@@ -109,6 +111,8 @@ class Service:
         if name in ("state", "map"):
             self._latest[name] = payload
         self.pubs[name].put(payload)
+        if self.recorder:
+            self.recorder.write_output(name, payload)
 
     def _answer_queries(self) -> None:
         k = self.cfg.keys

@@ -15,6 +15,8 @@ from .estimator.angles import wrap
 from .samples import MAX_BEARINGS_PER_FRAME, BearingFrame, ImuSample, SampleError
 
 VERSION = 1
+#: The service's published keys (leaves), one publisher each.
+OUTPUTS = ("state", "map", "diagnostics", "status")
 #: An input payload larger than this is refused before it is parsed.
 MAX_PAYLOAD_BYTES = 256 * 1024
 #: IMU samples in one batch message, at most.
@@ -46,44 +48,45 @@ class Keys:
         check_key_part("prefix", self.prefix)
         check_key_part("vehicle", self.vehicle)
 
-    def _k(self, leaf: str) -> str:
+    def topic(self, leaf: str) -> str:
+        """The key of one leaf (``imu``, ``state``, ...) of this vehicle."""
         return f"{self.prefix}/{self.vehicle}/{leaf}"
 
     @property
     def imu(self) -> str:
-        return self._k("imu")
+        return self.topic("imu")
 
     @property
     def bearings(self) -> str:
-        return self._k("bearings")
+        return self.topic("bearings")
 
     @property
     def state(self) -> str:
-        return self._k("state")
+        return self.topic("state")
 
     @property
     def map(self) -> str:
-        return self._k("map")
+        return self.topic("map")
 
     @property
     def diagnostics(self) -> str:
-        return self._k("diagnostics")
+        return self.topic("diagnostics")
 
     @property
     def status(self) -> str:
-        return self._k("status")
+        return self.topic("status")
 
     @property
     def alive(self) -> str:
-        return self._k("alive")
+        return self.topic("alive")
 
     @property
     def truth(self) -> str:
-        return self._k("truth")
+        return self.topic("truth")
 
     @property
     def truth_map(self) -> str:
-        return self._k("truth/map")
+        return self.topic("truth/map")
 
 
 def pack(obj) -> bytes:

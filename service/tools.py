@@ -3,14 +3,17 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import math
 import sys
 import time
 
 from . import protocol
 from .protocol import Keys
-from .recording import Recorder, read
+from .recording import Recorder, open_recording
 from .session import open_session
+
+log = logging.getLogger("bslam")
 
 
 def _jsonable(obj):
@@ -96,54 +99,128 @@ def echo(key: str, zenoh_cfg: dict, count: int | None, raw: bool) -> int:
     return 0
 
 
-def record(path: str, keys: Keys, zenoh_cfg: dict, duration: float | None) -> int:
-    """Record every input on the wire (IMU and bearings keys), in arrival order."""
+def record(path: str, keys: Keys, zenoh_cfg: dict, duration: float | None, cfg) -> int:
+    """Record every input and output on the wire (one channel per key), in arrival order, with
+    ``cfg`` (the configuration a replay of it should run with) as its metadata."""
     from drivers.base import Inbox
 
+    from .engine import DECODERS
+
+    recorder = Recorder(path, keys, cfg.raw, "wire")  # before subscribing: no MCAP, no session
     session = open_session(zenoh_cfg)
     inbox = Inbox()
-    subs = [
-        session.declare_subscriber(keys.imu, lambda s: inbox.put(("imu", s.payload.to_bytes()))),
-        session.declare_subscriber(keys.bearings, lambda s: inbox.put(("bearings", s.payload.to_bytes()))),
-    ]
-    rec = Recorder(path, {"keys": [keys.prefix, keys.vehicle], "source": "wire"})
+    roles = {**{k: "input" for k in DECODERS}, **{k: "output" for k in protocol.OUTPUTS}}
+    subs = [session.declare_subscriber(keys.topic(kind), (lambda kind: lambda s: inbox.put((kind, s.payload.to_bytes())))(kind))
+            for kind in roles]
+
+    def drain():
+        for kind, payload in inbox.drain():
+            if roles[kind] == "input":
+                recorder.write(kind, payload)
+            else:
+                recorder.write_output(kind, payload)
+
     end = None if duration is None else time.monotonic() + duration
     try:
         while end is None or time.monotonic() < end:
-            for kind, payload in inbox.drain():
-                rec.write(kind, payload)
+            drain()
             time.sleep(0.01)
     except KeyboardInterrupt:
         pass
     finally:
-        for kind, payload in inbox.drain():
-            rec.write(kind, payload)
         for s in subs:
             s.undeclare()
+        drain()
         session.close()
-        rec.close()
-    print(f"recorded {rec.count} inputs to {path}", file=sys.stderr)
+        recorder.close()
+    print(f"recorded {recorder.count} inputs and {sum(recorder.counts.values()) - recorder.count} outputs to {path}",
+          file=sys.stderr)
     return 0
 
 
-def replay(path: str, cfg, out: str | None) -> dict:
+def recorded_config(path: str) -> dict | None:
+    """The configuration a recording was made with, as this version reads it (unknown keys
+    dropped, missing ones at their defaults, each said on the log); None in an old-format file."""
+    from .config import adopt
+
+    rec = open_recording(path)
+    if rec.config is None:
+        return None
+    cfg, notes = adopt(rec.config)
+    for note in notes:
+        log.info("replay: %s", note)
+    return cfg
+
+
+def _replay_config(rec, cfg):
+    """The recording's configuration, or ``cfg``; every key where ``cfg`` differs from the
+    recorded one is warned about by name (a replay is exact only with the recorded values)."""
+    from .config import ServiceConfig, adopt, differences, load
+
+    if rec.config is None:
+        if cfg is None:
+            cfg = load(env={})
+        log.warning("replay: %s holds no configuration (old format): running with the current one", rec.path)
+        return cfg
+    recorded, _ = adopt(rec.config)
+    if cfg is None:
+        return ServiceConfig.from_dict(recorded)
+    for key, was, now in differences(recorded, cfg.raw):
+        log.warning("replay: %s overridden: recorded %s, replaying with %s", key, json.dumps(was), json.dumps(now))
+    return cfg
+
+
+def _progress(total: int | None, enabled: bool | None):
+    """A progress bar on stderr (tqdm, from the eval extra) if asked, or by default on a
+    terminal; nothing if tqdm is not installed."""
+    if enabled is False or (enabled is None and not sys.stderr.isatty()):
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        if enabled:
+            log.warning("replay: no progress bar: tqdm is not installed (pip install 'bearing-slam[eval]')")
+        return None
+    return tqdm(total=total, unit=" inputs", desc="replay", file=sys.stderr, mininterval=0.5)
+
+
+def replay(path: str, cfg=None, out: str | None = None, progress: bool | None = False,
+           golden_out: str | None = None) -> dict:
     """Run the estimator on a recording as fast as it goes; the outputs depend only on it.
 
-    Writes (``out``) the state message after every input and the final map, msgpack-packed.
+    ``cfg``: None runs with the recorded configuration; another one is used as given, with a
+    warning per key that differs from the recorded. Writes (``out``) the state message after
+    every input and the final map, msgpack-packed; ``golden_out``: the summary that
+    tests/service/test_golden_replay.py compares (docs/recording.md).
     """
+    import hashlib
+
     from .engine import Engine
 
-    header, records = read(path)
+    rec = open_recording(path)
+    cfg = _replay_config(rec, cfg)
+    if rec.meta.get("resumed_from_checkpoint") == "True":
+        log.warning("replay: the recorded run resumed from a checkpoint; a replay starts from an empty map and differs")
     engine = Engine(cfg, log_interval=math.inf)
+    trace = hashlib.sha256() if golden_out else None
     f = open(out, "wb") if out else None
+    bar = _progress(rec.total_inputs, progress)
     n = 0
     try:
-        for kind, payload in records:
+        for kind, payload in rec.inputs():
             engine.ingest(kind, payload)
+            engine.take_results()  # as the live loop does each tick (the NIS statistics)
             n += 1
-            if f:
-                f.write(protocol.pack(engine.state_message()))
+            if f or trace:
+                b = protocol.pack(engine.state_message())
+                if f:
+                    f.write(b)
+                if trace:
+                    trace.update(b)
+            if bar is not None and n % 1000 == 0:
+                bar.update(1000)
         engine.finish()
+        engine.take_results()
         final_state, final_map = engine.state_message(), engine.map_message()
         if f:
             f.write(protocol.pack(final_state))
@@ -151,7 +228,76 @@ def replay(path: str, cfg, out: str | None) -> dict:
     finally:
         if f:
             f.close()
-    return {"inputs": n, "state": final_state, "map": final_map, "rejected": dict(engine.rejected)}
+        if bar is not None:
+            bar.update(n % 1000)
+            bar.close()
+    result = {"inputs": n, "state": final_state, "map": final_map, "rejected": dict(engine.rejected),
+              "initializer": cfg.section("initializer")["name"], "truncated": rec.truncated}
+    if golden_out:
+        from pathlib import Path
+
+        Path(golden_out).write_text(golden_text(engine, result, trace.hexdigest(), Path(path).name))
+    return result
+
+
+def golden_text(engine, result: dict, trace_sha256: str, name: str) -> str:
+    """What a replay computed, every number with all its digits (repr: exact), one value or row
+    a line so that a changed number shows as a changed line in review."""
+    st = engine.filt.state
+    x, P = st.x, st.P
+    layout = [[str(k), st.block(k).offset, st.block(k).size] for k in st.keys()]
+    diag = engine.diagnostics({}, {})
+    counters = {k: v for k, v in diag.items() if k not in ("loop", "inputs", "v")}
+    doc = {
+        "format": "bslam-golden-replay",
+        "version": 1,
+        "recording": name,
+        "inputs": result["inputs"],
+        "state_after_each_input_sha256": trace_sha256,
+        "final_state": result["state"],
+        "state_x": [float(v) for v in x],
+        "state_P_diagonal": [float(v) for v in P.diagonal()],
+        "state_layout": layout,
+        "landmarks [id, x, y, sxx, sxy, syy]": result["map"]["landmarks"],
+        "initializing [id, sightings, x, y]": result["map"]["initializing"],
+        "counters": counters,
+    }
+    return _lines(_jsonable_exact(doc), 0) + "\n"
+
+
+def _jsonable_exact(obj):
+    """JSON values; non-finite floats as the strings "nan", "inf", "-inf" (JSON has none)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return repr(obj)
+    if isinstance(obj, dict):
+        return {str(k): _jsonable_exact(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable_exact(v) for v in obj]
+    return obj
+
+
+def _lines(obj, depth: int) -> str:
+    """Maps one key a line; lists of scalars one value a line; lists of lists one row a line."""
+    pad, inner = " " * depth, " " * (depth + 1)
+    if isinstance(obj, dict):
+        if not obj:
+            return "{}"
+        items = [f"{inner}{json.dumps(k)}: {_lines(v, depth + 1)}" for k, v in obj.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(obj, list) and obj and all(isinstance(v, (list, dict)) for v in obj):
+        return "[\n" + ",\n".join(inner + json.dumps(v) for v in obj) + "\n" + pad + "]"
+    if isinstance(obj, list) and len(obj) > 1:
+        return "[\n" + ",\n".join(inner + json.dumps(v) for v in obj) + "\n" + pad + "]"
+    return json.dumps(obj)
+
+
+def convert(src: str, dst: str, cfg=None) -> int:
+    from .recording import convert as convert_recording
+
+    n = convert_recording(src, dst, None if cfg is None else cfg.raw)
+    print(f"{src}: {n} inputs written to {dst}" + ("" if cfg else " (no configuration: the old format holds none)"),
+          file=sys.stderr)
+    return 0
 
 
 #: Statuses a health probe reports as unhealthy: the estimate is broken, or no longer current.
