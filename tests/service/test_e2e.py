@@ -121,7 +121,7 @@ async def test_sim_service_subscriber_end_to_end(endpoint, tmp_path):
 
 @pytest.mark.asyncio
 async def test_recorded_inputs_replay_bit_identically(endpoint, tmp_path):
-    rec = tmp_path / "run.bslam"
+    rec = tmp_path / "run.mcap"
     svc, stop, task, client, col, sim_session, pub, run = await run_scenario(endpoint, tmp_path, duration=15.0, record=str(rec))
     try:
         await pub.run_realtime()
