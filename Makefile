@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: setup test demo results bench clean fuzz soak
+.PHONY: setup test demo results bench clean fuzz soak golden
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,10 @@ soak: $(STAMP)
 	mkdir -p out/soak
 	$(BIN)/python bench/soak_checkpoint.py --cycles 100 --json docs/soak-checkpoint.json
 	$(BIN)/python bench/soak_load.py --seconds 30 --out docs/soak-load.json
+
+# The golden replay summary (docs/recording.md): regenerate after an intended change to the numbers.
+golden: $(STAMP)
+	$(BIN)/bslam --log-level ERROR replay tests/data/golden-run.mcap --golden-out tests/data/golden-run.replay.json
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
