@@ -39,7 +39,7 @@ FLUSH_INTERVAL = 1.0
 INSTALL_HINT = "MCAP recordings need the mcap package: pip install 'bearing-slam[mcap]'"
 
 
-# --- the schemas of the payloads (docs/protocol.md is the reference) -----------------------------
+# --- the schemas of the payloads, JSON Schema draft 7 (docs/protocol.md is the reference) ---------
 def _num(unit: str) -> dict:
     return {"type": "number", "description": unit}
 
@@ -66,7 +66,7 @@ SCHEMAS: dict[str, dict] = {
             "sigma": _num("rad, bearing noise of this frame"),
             "obs": {"type": "array", "maxItems": 1024,
                     "items": {"type": "array", "minItems": 2, "maxItems": 2,
-                              "prefixItems": [{"type": "integer", "minimum": 0}, _num("rad from the optical axis")]}},
+                              "items": [{"type": "integer", "minimum": 0}, _num("rad from the optical axis")]}},
         },
     },
     "state": {
@@ -109,9 +109,13 @@ SCHEMAS: dict[str, dict] = {
 }
 
 
+JSON_SCHEMA_DRAFT = "http://json-schema.org/draft-07/schema#"
+
+
 def schema_for(kind: str) -> dict:
     """A kind without a schema of its own (a sensor added later) gets an open one."""
-    return SCHEMAS.get(kind) or {"title": f"bslam.{kind}", "description": "msgpack payload"}
+    schema = SCHEMAS.get(kind) or {"title": f"bslam.{kind}", "description": "msgpack payload"}
+    return {"$schema": JSON_SCHEMA_DRAFT, **schema}
 
 
 def _mcap():

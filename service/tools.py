@@ -112,6 +112,7 @@ def record(path: str, keys: Keys, zenoh_cfg: dict, duration: float | None, cfg) 
     roles = {**{k: "input" for k in DECODERS}, **{k: "output" for k in protocol.OUTPUTS}}
     subs = [session.declare_subscriber(keys.topic(kind), (lambda kind: lambda s: inbox.put((kind, s.payload.to_bytes())))(kind))
             for kind in roles]
+    print(f"recording {keys.topic('*')} to {path}", file=sys.stderr, flush=True)
 
     def drain():
         for kind, payload in inbox.drain():

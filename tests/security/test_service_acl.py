@@ -30,7 +30,7 @@ async def test_service_with_acl_ignores_a_viewers_injected_imu(variant, pki, tmp
     cfg = config.load(env={}, overrides={"zenoh": {"listen": endpoint, "config_file": str(zconf)},
                                          "loop": {"latency": "1.0"}})
     keys = cfg.keys
-    rec = tmp_path / "run.bslam"
+    rec = tmp_path / "run.mcap"
     svc = Service(cfg, record_path=str(rec))
     stop = asyncio.Event()
     task = asyncio.create_task(svc.run(stop))

@@ -107,6 +107,30 @@ def test_the_reference_reader_sees_a_channel_per_key_with_schemas_counts_and_met
         assert info["git_revision"] == "unknown"
 
 
+def test_every_valid_message_matches_its_channel_schema(live):
+    fastjsonschema = pytest.importorskip("fastjsonschema")
+    svc, path = live
+    checked = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in mcap_reader.make_reader(f).iter_messages():
+            try:
+                obj = protocol.unpack(message.data)
+            except protocol.ProtocolError:
+                assert channel.metadata["role"] == "input"  # the garbage put on the wire
+                continue
+            if channel.topic not in checked:
+                checked[channel.topic] = fastjsonschema.compile(json.loads(schema.data))
+            checked[channel.topic](obj)  # raises JsonSchemaValueException on a mismatch
+    assert len(checked) == 6
+    # And the schemas are not vacuous: a frame without its bearings, a state without cov fail.
+    with pytest.raises(fastjsonschema.JsonSchemaValueException):
+        checked[svc.cfg.keys.bearings]({"t": 1.0, "pan": 0.0})
+    with pytest.raises(fastjsonschema.JsonSchemaValueException):
+        checked[svc.cfg.keys.imu]({"batch": [[1.0, 0.0, 0.0]]})
+    with pytest.raises(fastjsonschema.JsonSchemaValueException):
+        checked[svc.cfg.keys.bearings]({"t": 1.0, "obs": [["a", 0.1]]})
+
+
 def test_replay_uses_the_recorded_configuration_and_equals_the_live_run(live, tmp_path):
     svc, path = live
     result = replay(str(path))  # no configuration given: the recorded one
@@ -131,6 +155,53 @@ def test_each_override_of_the_recorded_configuration_is_warned_by_name(live, tmp
     assert len(warned) == 3, warned
     for key in ("initializer.name", "filter.gate", "health.hold"):
         assert any(key in line for line in warned), (key, warned)
+
+
+def test_bslam_record_takes_inputs_and_outputs_off_the_wire_with_its_configuration(endpoint, tmp_path):
+    path = tmp_path / "wire.mcap"
+    cfg = config.load(env={}, overrides={"zenoh": {"listen": endpoint, "vehicle": "rover2"}, "loop": {"latency": "1.0"}})
+
+    async def go():
+        svc = Service(cfg)
+        stop = asyncio.Event()
+        task = asyncio.create_task(svc.run(stop))
+        await asyncio.wait_for(svc.started.wait(), 10)
+        env = {k: v for k, v in os.environ.items() if not k.startswith("BSLAM_")}
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "service", "record", str(path), "--connect", endpoint, "--vehicle", "rover2",
+            "--initializer", "inverse-depth", cwd=ROOT, env=env, stderr=asyncio.subprocess.PIPE)
+        session = open_session(client_config([endpoint]))
+        pub = SimPublisher(session, cfg.keys, simulate(dataclasses.replace(load_scenario("densemap"), duration_max=6.0), 2), speed=10.0)
+        try:
+            line = await asyncio.wait_for(proc.stderr.readline(), 30)  # subscribed
+            assert b"recording bslam/rover2/*" in line, line
+            await pub.run_realtime()
+            await asyncio.sleep(0.5)
+        finally:
+            proc.send_signal(2)  # SIGINT: the recorder closes the file
+            err = (await asyncio.wait_for(proc.stderr.read(), 30)).decode()
+            await proc.wait()
+            stop.set()
+            await asyncio.wait_for(task, 10)
+            pub.close()
+            session.close()
+        assert proc.returncode == 0, err
+        return svc, pub
+
+    svc, pub = asyncio.run(go())
+    with open(path, "rb") as f:
+        reader = mcap_reader.make_reader(f)
+        summary = reader.get_summary()
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    counts = {c.topic: summary.statistics.channel_message_counts[i] for i, c in summary.channels.items()}
+    keys = cfg.keys
+    assert counts[keys.bearings] == pub.sent["frames"] and counts[keys.imu] > 0
+    assert counts[keys.state] > 10 and counts[keys.map] > 0  # the service's outputs, as published
+    stored = {s: json.loads(v) for s, v in metadata["config"].items()}
+    assert stored["initializer"]["name"] == "inverse-depth" and stored["zenoh"]["vehicle"] == "rover2"
+    assert metadata["bslam"]["source"] == "wire"
+    result = replay(str(path))
+    assert result["initializer"] == "inverse-depth" and result["inputs"] == counts[keys.imu] + counts[keys.bearings]
 
 
 def old_format(path: Path, records) -> None:
