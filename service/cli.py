@@ -301,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         s = result["state"]
         print(json.dumps({"inputs": result["inputs"], "t": s["t"], "x": s["x"], "y": s["y"], "psi": s["psi"],
                           "landmarks": len(result["map"]["landmarks"]), "rejected": result["rejected"],
-                          "initializer": result["initializer"]}))
+                          "initializer": result["initializer"], "matches_recorded_map": result["matches_recorded_map"]}))
         return 0
     if args.command == "convert":
         from .tools import convert

@@ -152,7 +152,6 @@ class Recorder:
         self._channels: dict[tuple[str, str], int] = {}
         self._last_ns = 0
         self._last_flush = time.monotonic()
-        self._flush = getattr(self._w, "flush", None)  # mcap >= 1.6
         self.count = 0  # input records
         self.counts: Counter[str] = Counter()  # messages per topic
         self._closed = False
@@ -184,9 +183,9 @@ class Recorder:
         self._w.add_message(self._channel(kind, role), log_time=ns, data=bytes(payload), publish_time=ns,
                             sequence=seq & 0xFFFFFFFF)
         self.counts[self._keys.topic(kind)] += 1
-        if self._flush is not None and time.monotonic() - self._last_flush >= FLUSH_INTERVAL:
+        if time.monotonic() - self._last_flush >= FLUSH_INTERVAL:
             self._last_flush = time.monotonic()
-            self._flush()
+            self._w.flush()  # closes the chunk: a crash loses at most this interval
 
     def write(self, kind: str, payload: bytes) -> None:
         self._add(kind, payload, "input")
@@ -220,6 +219,21 @@ class Recording:
     channels: list = field(default_factory=list)  # MCAP: (topic, kind, role, message count or None)
     _inputs: Callable[[], Iterator[tuple[str, bytes]]] | None = None
     truncated: bool = False
+
+    def last_output(self, kind: str) -> bytes | None:
+        """The last recorded output of ``kind`` (e.g. the run's final map), None if there is none
+        or the file has no index to find it by (old format, a recorder that did not close)."""
+        topics = [t for t, k, role, _ in self.channels if k == kind and role == "output"]
+        if self.format != "mcap" or not topics:
+            return None
+        mcap_reader, _ = _mcap()
+        try:
+            with open(self.path, "rb") as f:
+                for _, _, message in mcap_reader.make_reader(f).iter_messages(topics=topics, reverse=True):
+                    return bytes(message.data)
+        except Exception as e:
+            raise _mcap_failure(self.path, e) from None
+        return None
 
     def inputs(self) -> Iterator[tuple[str, bytes]]:
         if self._inputs is None:

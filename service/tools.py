@@ -233,12 +233,29 @@ def replay(path: str, cfg=None, out: str | None = None, progress: bool | None = 
             bar.update(n % 1000)
             bar.close()
     result = {"inputs": n, "state": final_state, "map": final_map, "rejected": dict(engine.rejected),
-              "initializer": cfg.section("initializer")["name"], "truncated": rec.truncated}
+              "initializer": cfg.section("initializer")["name"], "truncated": rec.truncated,
+              "matches_recorded_map": _matches_recorded_map(rec, final_map)}
     if golden_out:
         from pathlib import Path
 
         Path(golden_out).write_text(golden_text(engine, result, trace.hexdigest(), Path(path).name))
     return result
+
+
+def _matches_recorded_map(rec, final_map: dict) -> bool | None:
+    """Is the replay's final map the one the recorded run published last (at its clean stop,
+    after the same final fuse)? None when the recording holds no map."""
+    last = rec.last_output("map")
+    if last is None:
+        return None
+    try:
+        recorded = protocol.unpack(last)
+    except protocol.ProtocolError:
+        return False
+    same = all(recorded.get(k) == final_map[k] for k in ("t", "landmarks", "initializing"))
+    if not same:
+        log.warning("replay: the final map differs from the one the recorded run published last")
+    return same
 
 
 def golden_text(engine, result: dict, trace_sha256: str, name: str) -> str:

@@ -19,7 +19,8 @@ RECORDING, GOLDEN = DATA / "golden-run.mcap", DATA / "golden-run.replay.json"
 
 def test_the_replay_of_the_committed_recording_gives_the_committed_numbers(tmp_path):
     out = tmp_path / "replay.json"
-    replay(str(RECORDING), golden_out=str(out))
+    result = replay(str(RECORDING), golden_out=str(out))
+    assert result["matches_recorded_map"] is True  # and the live service's own last map, in the file
     assert out.read_text() == GOLDEN.read_text(), (
         "the replay's numbers changed: if intended, regenerate with\n"
         "  .venv/bin/bslam replay tests/data/golden-run.mcap --golden-out tests/data/golden-run.replay.json")

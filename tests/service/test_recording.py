@@ -136,11 +136,13 @@ def test_replay_uses_the_recorded_configuration_and_equals_the_live_run(live, tm
     result = replay(str(path))  # no configuration given: the recorded one
     assert result["initializer"] == "inverse-depth"
     assert result["map"]["landmarks"] == svc.engine.map_message()["landmarks"]
+    assert result["matches_recorded_map"] is True  # the live run's own last map, in the file
     assert result["inputs"] == svc.recorder.count
     proc = bslam("replay", str(path), "--out", str(tmp_path / "a.out"))
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["initializer"] == "inverse-depth" and "overridden" not in proc.stderr
     again = bslam("replay", str(path), "--out", str(tmp_path / "b.out"))
+    assert again.returncode == 0, again.stderr
     assert (tmp_path / "a.out").read_bytes() == (tmp_path / "b.out").read_bytes()
 
 
@@ -151,6 +153,7 @@ def test_each_override_of_the_recorded_configuration_is_warned_by_name(live, tmp
                  "--set", "filter.gate=9.0")
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["initializer"] == "constrained"
+    assert json.loads(proc.stdout)["matches_recorded_map"] is False
     warned = [line for line in proc.stderr.splitlines() if "overridden" in line]
     assert len(warned) == 3, warned
     for key in ("initializer.name", "filter.gate", "health.hold"):
@@ -230,7 +233,7 @@ def test_an_old_recording_and_its_mcap_conversion_replay_bit_identically(tmp_pat
     assert proc.returncode == 0, proc.stderr
     c = replay(str(tmp_path / "idp.mcap"), None, str(tmp_path / "idp.out"))
     d = replay(str(old), config.load(env={}, overrides={"initializer": {"name": "inverse-depth"}}), str(tmp_path / "old-idp.out"))
-    assert c["initializer"] == "inverse-depth"
+    assert c["initializer"] == "inverse-depth" and c["map"] == d["map"]
     assert (tmp_path / "idp.out").read_bytes() == (tmp_path / "old-idp.out").read_bytes() != (tmp_path / "old.out").read_bytes()
 
 
