@@ -272,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             asyncio.run(serve())
-        except RuntimeError as e:
+        except (RuntimeError, OSError) as e:  # OSError: e.g. a --record file that cannot be created
             raise SystemExit(f"bslam: {e}") from None
         return 0
     if args.command == "sim":

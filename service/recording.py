@@ -167,14 +167,19 @@ class Recorder:
             self._channels[(kind, role)] = cid
         return cid
 
-    def _add(self, kind: str, payload: bytes, role: str) -> None:
+    def _add(self, kind: str, payload: bytes, role: str) -> bool:
         if self.failed:
-            return
+            return False
         try:
             self._add_message(kind, payload, role)
+            return True
         except (OSError, ValueError) as e:  # a full disk stops the recording, never the caller
-            self.failed = f"{type(e).__name__}: {e}"
-            log.error("recording stopped after %d messages: %s", sum(self.counts.values()), self.failed)
+            self._fail(e)
+            return False
+
+    def _fail(self, e: Exception) -> None:
+        self.failed = f"{type(e).__name__}: {e}"
+        log.error("recording stopped after %d messages: %s", sum(self.counts.values()), self.failed)
 
     def _add_message(self, kind: str, payload: bytes, role: str) -> None:
         now = time.time_ns()
@@ -188,8 +193,7 @@ class Recorder:
             self._w.flush()  # closes the chunk: a crash loses at most this interval
 
     def write(self, kind: str, payload: bytes) -> None:
-        self._add(kind, payload, "input")
-        self.count += 1
+        self.count += self._add(kind, payload, "input")
 
     def write_output(self, kind: str, payload: bytes) -> None:
         self._add(kind, payload, "output")
@@ -201,8 +205,14 @@ class Recorder:
         try:
             if not self.failed:
                 self._w.finish()
+        except (OSError, ValueError) as e:
+            self._fail(e)
         finally:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError as e:  # the last buffered bytes could not be written
+                if not self.failed:
+                    self._fail(e)
 
 
 # --- reading ---------------------------------------------------------------------------------

@@ -106,7 +106,7 @@ def record(path: str, keys: Keys, zenoh_cfg: dict, duration: float | None, cfg) 
 
     from .engine import DECODERS
 
-    recorder = Recorder(path, keys, cfg.raw, "wire")  # before subscribing: no MCAP, no session
+    recorder = Recorder(path, keys, cfg.raw, "wire")  # first: a file that cannot be written fails before zenoh opens
     session = open_session(zenoh_cfg)
     inbox = Inbox()
     roles = {**{k: "input" for k in DECODERS}, **{k: "output" for k in protocol.OUTPUTS}}

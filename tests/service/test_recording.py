@@ -272,6 +272,16 @@ def test_a_recording_cut_short_replays_what_it_holds(tmp_path, monkeypatch, capl
     assert ref["state"]["x"] == result["state"]["x"]
 
 
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_full_disk_stops_the_recording_and_never_the_caller(caplog, monkeypatch):
+    recs = [(k, p) for k, p, _ in honest.records()[:600]]
+    rec = write("/dev/full", recs, flush_every=0.0, monkeypatch=monkeypatch)  # every flush: ENOSPC
+    rec.write_output("state", b"\x80")
+    rec.close()
+    assert rec.failed and "No space left" in rec.failed and rec.count < 600
+    assert "recording stopped" in caplog.text
+
+
 def test_an_mcap_file_that_is_not_a_bslam_recording_is_refused_by_name(tmp_path):
     from mcap.writer import Writer
 
