@@ -20,7 +20,8 @@ payloads):
   values (in range of their wire types, packed and parsed by pymavlink, some bit-flipped) and
   random bytes through the parser; its inbox output must decode as valid IMU samples.
 * ``config``: service/config.py ``load`` on mutated TOML and random text: only ``ConfigError``.
-* ``recording``: service/recording.py ``read`` on random, truncated and bit-flipped recordings:
+* ``recording``: service/recording.py ``read`` on random, truncated and bit-flipped recordings
+  (the old msgpack stream and MCAP):
   only ``ValueError``; the records it yields are replayed into an engine (as ``bslam replay``).
 * ``checkpoint``: service/checkpoint.py ``read``, when that module exists: only CheckpointError.
 * ``atheris`` (coverage-guided, optional: ``pip install "atheris<3"``, the 2.3.0 wheel): the
@@ -895,9 +896,9 @@ def fuzz_config(stats: Stats, r: random.Random, n: int, tmp: Path) -> None:
 
 
 # --- recordings ---------------------------------------------------------------------------------
-def recording_case(r: random.Random) -> bytes:
-    buf = io.BytesIO()
-    buf.write(msgpack.packb({"format": recording.FORMAT, "version": 1}))
+def recording_case(r: random.Random, tmp: Path) -> bytes:
+    """An old-format or (half the time) an MCAP recording, then maybe cut, mutated or replaced."""
+    items = []
     for _ in range(r.randint(0, 6)):
         k = r.random()
         if k < 0.6:
@@ -906,8 +907,25 @@ def recording_case(r: random.Random) -> bytes:
             item = [maybe(r, r.choice(["imu", "bearings", "x"]), 0.3), maybe(r, r.randbytes(8), 0.3)]
         else:
             item = value(r)
-        buf.write(pack(r, item))
-    data = buf.getvalue()
+        items.append(item)
+    if r.random() < 0.5:
+        path = tmp / "case.mcap"
+        rec = recording.Recorder(path, protocol.Keys(), config_mod.defaults() if r.random() < 0.5 else None, "fuzz")
+        for item in items:
+            if not (isinstance(item, list) and len(item) == 2 and isinstance(item[0], str) and isinstance(item[1], bytes)):
+                continue  # MCAP holds [kind, bytes] only: the rest is what the old format can carry
+            if r.random() < 0.8:
+                rec.write(item[0], item[1])
+            else:
+                rec.write_output(item[0], item[1])
+        rec.close()
+        data = path.read_bytes()
+    else:
+        buf = io.BytesIO()
+        buf.write(msgpack.packb({"format": recording.FORMAT, "version": 1}))
+        for item in items:
+            buf.write(pack(r, item))
+        data = buf.getvalue()
     k = r.random()
     if k < 0.4:
         return data
@@ -924,7 +942,7 @@ def fuzz_recording(stats: Stats, r: random.Random, n: int, tmp: Path) -> None:
     t0 = time.perf_counter()
     path = tmp / "fuzz.bslam"
     for _ in range(n):
-        data = recording_case(r)
+        data = recording_case(r, tmp)
         path.write_bytes(data)
         stats.cases["recording"] += 1
         stage = "read"
