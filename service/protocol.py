@@ -15,8 +15,6 @@ from .estimator.angles import wrap
 from .samples import MAX_BEARINGS_PER_FRAME, BearingFrame, ImuSample, SampleError
 
 VERSION = 1
-#: The service's published keys (leaves), one publisher each.
-OUTPUTS = ("state", "map", "diagnostics", "status")
 #: An input payload larger than this is refused before it is parsed.
 MAX_PAYLOAD_BYTES = 256 * 1024
 #: IMU samples in one batch message, at most.
@@ -48,45 +46,48 @@ class Keys:
         check_key_part("prefix", self.prefix)
         check_key_part("vehicle", self.vehicle)
 
-    def topic(self, leaf: str) -> str:
-        """The key of one leaf (``imu``, ``state``, ...) of this vehicle."""
+    def _k(self, leaf: str) -> str:
         return f"{self.prefix}/{self.vehicle}/{leaf}"
+
+    def input(self, kind: str) -> str:
+        """The key of a registered input kind (service/sensors.py): ``<prefix>/<vehicle>/<kind>``."""
+        return self._k(kind)
 
     @property
     def imu(self) -> str:
-        return self.topic("imu")
+        return self._k("imu")
 
     @property
     def bearings(self) -> str:
-        return self.topic("bearings")
+        return self._k("bearings")
 
     @property
     def state(self) -> str:
-        return self.topic("state")
+        return self._k("state")
 
     @property
     def map(self) -> str:
-        return self.topic("map")
+        return self._k("map")
 
     @property
     def diagnostics(self) -> str:
-        return self.topic("diagnostics")
+        return self._k("diagnostics")
 
     @property
     def status(self) -> str:
-        return self.topic("status")
+        return self._k("status")
 
     @property
     def alive(self) -> str:
-        return self.topic("alive")
+        return self._k("alive")
 
     @property
     def truth(self) -> str:
-        return self.topic("truth")
+        return self._k("truth")
 
     @property
     def truth_map(self) -> str:
-        return self.topic("truth/map")
+        return self._k("truth/map")
 
 
 def pack(obj) -> bytes:
@@ -181,6 +182,28 @@ def decode_bearings(payload: bytes) -> BearingFrame:
         return BearingFrame(t, pan, tuple((p[0], _number(p[1], f"bearings.obs[{i}]")) for i, p in enumerate(obs)), sigma)
     except SampleError as e:
         raise ProtocolError("bad_value", str(e)) from None
+
+
+def decode_fields(payload: bytes, kind: str, cls, fields: tuple[str, ...], optional: tuple[str, ...] = ()) -> list:
+    """A flat map of numbers ``{"t", field, ...}`` -> ``[cls(t=..., field=...)]``, validated: the
+    decoder of a simple registered kind (service/sensors.py). Unknown keys are ignored (room
+    for later versions); ``optional`` fields may be absent (the sample's default)."""
+    d = _map(unpack(payload), kind)
+    values = {}
+    for name in ("t", *fields, *optional):
+        v = _field(d, name, kind, optional=name in optional)
+        if v is not None:
+            values[name] = _number(v, f"{kind}.{name}")
+    try:
+        return [cls(**values)]
+    except SampleError as e:
+        raise ProtocolError("bad_value", str(e)) from None
+
+
+def encode_fields(samples: list, fields: tuple[str, ...]) -> bytes:
+    """The inverse of ``decode_fields`` for one sample (``None`` fields left out)."""
+    (s,) = samples
+    return pack({name: getattr(s, name) for name in ("t", *fields) if getattr(s, name) is not None})
 
 
 def fill_pan(payload: bytes, pan_at) -> bytes:

@@ -127,6 +127,11 @@ def _mcap():
 
 
 # --- writing ---------------------------------------------------------------------------------
+def topic_of(keys, kind: str, role: str) -> str:
+    """The zenoh key of a kind: an input's (service/sensors.py), or a published one's."""
+    return keys.input(kind) if role == "input" else getattr(keys, kind)
+
+
 class Recorder:
     """Writes a recording as MCAP. ``write`` takes an input record, ``write_output`` an output
     message's payload; both in the order they happened, each on its kind's key of ``keys``."""
@@ -157,15 +162,15 @@ class Recorder:
         self._closed = False
         self.failed: str | None = None
 
-    def _channel(self, kind: str, role: str) -> int:
-        cid = self._channels.get((kind, role))
-        if cid is None:
+    def _channel(self, kind: str, role: str) -> tuple[int, str]:
+        found = self._channels.get((kind, role))
+        if found is None:
             schema = schema_for(kind)
             sid = self._w.register_schema(schema["title"], SCHEMA_ENCODING, json.dumps(schema).encode())
-            cid = self._w.register_channel(self._keys.topic(kind), MESSAGE_ENCODING, sid,
-                                           {"kind": kind, "role": role})
-            self._channels[(kind, role)] = cid
-        return cid
+            topic = topic_of(self._keys, kind, role)
+            found = self._w.register_channel(topic, MESSAGE_ENCODING, sid, {"kind": kind, "role": role}), topic
+            self._channels[(kind, role)] = found
+        return found
 
     def _add(self, kind: str, payload: bytes, role: str) -> bool:
         if self.failed:
@@ -185,9 +190,9 @@ class Recorder:
         now = time.time_ns()
         self._last_ns = ns = max(now, self._last_ns + 1)  # strictly increasing: log order = arrival order
         seq = sum(self.counts.values())
-        self._w.add_message(self._channel(kind, role), log_time=ns, data=bytes(payload), publish_time=ns,
-                            sequence=seq & 0xFFFFFFFF)
-        self.counts[self._keys.topic(kind)] += 1
+        cid, topic = self._channel(kind, role)
+        self._w.add_message(cid, log_time=ns, data=bytes(payload), publish_time=ns, sequence=seq & 0xFFFFFFFF)
+        self.counts[topic] += 1
         if time.monotonic() - self._last_flush >= FLUSH_INTERVAL:
             self._last_flush = time.monotonic()
             self._w.flush()  # closes the chunk: a crash loses at most this interval

@@ -104,15 +104,17 @@ def record(path: str, keys: Keys, zenoh_cfg: dict, duration: float | None, cfg) 
     ``cfg`` (the configuration a replay of it should run with) as its metadata."""
     from drivers.base import Inbox
 
-    from .engine import DECODERS
+    from .outputs import PUBLISHED
+    from .recording import topic_of
+    from .sensors import SENSORS
 
     recorder = Recorder(path, keys, cfg.raw, "wire")  # first: a file that cannot be written fails before zenoh opens
     session = open_session(zenoh_cfg)
     inbox = Inbox()
-    roles = {**{k: "input" for k in DECODERS}, **{k: "output" for k in protocol.OUTPUTS}}
-    subs = [session.declare_subscriber(keys.topic(kind), (lambda kind: lambda s: inbox.put((kind, s.payload.to_bytes())))(kind))
-            for kind in roles]
-    print(f"recording {keys.topic('*')} to {path}", file=sys.stderr, flush=True)
+    roles = {**{s.kind: "input" for s in SENSORS}, **{k: "output" for k in PUBLISHED}}
+    subs = [session.declare_subscriber(topic_of(keys, kind, role), (lambda kind: lambda s: inbox.put((kind, s.payload.to_bytes())))(kind))
+            for kind, role in roles.items()]
+    print(f"recording {keys.input('*')} to {path}", file=sys.stderr, flush=True)
 
     def drain():
         for kind, payload in inbox.drain():
