@@ -154,7 +154,7 @@ class Recorder:
             self._w.add_metadata("config", {section: json.dumps(value, sort_keys=True, default=str)
                                             for section, value in config.items()})
         self._keys = keys
-        self._channels: dict[tuple[str, str], int] = {}
+        self._channels: dict[tuple[str, str], tuple[int, str]] = {}  # (kind, role) -> (id, topic)
         self._last_ns = 0
         self._last_flush = time.monotonic()
         self.count = 0  # input records

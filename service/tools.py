@@ -237,7 +237,7 @@ def replay(path: str, cfg=None, out: str | None = None, progress: bool | None = 
     result = {"inputs": n, "state": final_state, "map": final_map, "rejected": dict(engine.rejected),
               "initializer": cfg.section("initializer")["name"], "truncated": rec.truncated,
               "matches_recorded_map": _matches_recorded_map(rec, final_map)}
-    if golden_out:
+    if golden_out and trace is not None:
         from pathlib import Path
 
         Path(golden_out).write_text(golden_text(engine, result, trace.hexdigest(), Path(path).name))
