@@ -44,6 +44,7 @@ class Service:
         self.checkpointer: Writer | None = (
             Writer(ck["path"], ck["interval"], cfg.raw, {"vehicle": cfg.keys.vehicle}) if ck["path"] else None)
         self.record_path = record_path
+        self._record_meta = {"resumed_from_checkpoint": resume is not None}  # such a run replays differently
         self.session = session
         self._own_session = session is None
         # Opened by __aenter__, closed by __aexit__.
@@ -74,9 +75,9 @@ class Service:
         try:
             self.inputs = Inputs(self.cfg, self.session, self.engine.sensors)
             self.outputs = Outputs(self.session, self.cfg.keys, self._fresh)
-            if self.record_path:
-                k = self.cfg.keys
-                self.recorder = Recorder(self.record_path, {"keys": [k.prefix, k.vehicle]})
+            if self.record_path:  # the inputs as taken from the inbox, every output as published
+                self.recorder = Recorder(self.record_path, self.cfg.keys, self.cfg.raw, "service", self._record_meta)
+                self.outputs.tap = self.recorder.write_output
         except BaseException:
             self._close()
             raise

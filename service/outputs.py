@@ -26,12 +26,16 @@ class Outputs:
         self.queryables = [session.declare_queryable(getattr(keys, name), self._queries.append, complete=True)
                            for name in QUERYABLE]
         self.token = session.liveliness().declare_token(keys.alive)  # dropping it undeclares it
+        #: Called with (name, payload) after each publication (the recorder).
+        self.tap: Callable[[str, bytes], None] | None = None
 
     def publish(self, name: str, msg: dict) -> None:
         payload = protocol.pack(msg)
         if name in QUERYABLE:
             self._latest[name] = payload
         self.pubs[name].put(payload)
+        if self.tap is not None:
+            self.tap(name, payload)
 
     def answer_queries(self) -> None:
         by_key = {getattr(self.keys, n): n for n in QUERYABLE}
