@@ -46,6 +46,8 @@ def main() -> int:
     ap.add_argument("--json", required=True)
     ap.add_argument("--figures", help="directory for mrclam_*.png")
     ap.add_argument("--markdown", action="store_true", help="only print the table of an existing --json")
+    ap.add_argument("--sensitivity", action="store_true",
+                    help="also inverse-depth with the bearing sigma and the yaw-rate density x0.7 and x1.4")
     args = ap.parse_args()
     if args.markdown:
         print(markdown(json.loads(Path(args.json).read_text())["runs"]))
@@ -71,12 +73,30 @@ def main() -> int:
                 full = mrclam.result_json(ds, rc, rr)
                 plots.map_plot(full, ds.survey, f"{stem}_map.png")
                 plots.innovation_plot(rr, ds, f"{stem}_innovations.png")
+    sens = []
+    if args.sensitivity:
+        for robot in [int(r) for r in args.robots.split(",")]:
+            ds = mrclam.load(args.dir, robot)
+            for key, f in (("sigma_bearing", 0.7), ("sigma_bearing", 1.4), ("density_w", 0.7), ("density_w", 1.4)):
+                rc = mrclam.RunConfig(initializer="inverse-depth")
+                if key == "sigma_bearing":
+                    rc.sigma_bearing *= f
+                else:
+                    d = list(rc.odometry_density)
+                    d[1] *= f
+                    rc.odometry_density = tuple(d)
+                res = mrclam.result_json(ds, rc, mrclam.run(ds, rc))
+                s = res["score"]
+                sens.append({"robot": robot, "change": f"{key} x{f}", "mapped": s["mapped"], "rmse": s.get("rmse"),
+                             "with_features_at_end": s.get("with_features_at_end")})
+                print(sens[-1], flush=True)
     bo = [r["score"].get("rmse", float("inf")) for r in rows if not r["with_range"] and r["jacobians"] == "fej"]
     summary = {"bearings_only_median_rmse": statistics.median(bo), "bearings_only_max_rmse": max(bo),
                "all_15_mapped": all(r["score"]["mapped"] == 15 for r in rows if not r["with_range"] and r["jacobians"] == "fej")}
     print(json.dumps(summary))
     print(markdown(rows))
-    Path(args.json).write_text(json.dumps({"command": " ".join(sys.argv), "runs": rows, "summary": summary}, indent=1))
+    Path(args.json).write_text(json.dumps({"command": " ".join(sys.argv), "runs": rows, "summary": summary,
+                                           "sensitivity": sens}, indent=1))
     return 0
 
 

@@ -18,6 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--range-for", type=float, metavar="S",
                    help="a diagnostic: fuse the ranges during the first S seconds only, bearings only afterwards")
     m.add_argument("--jacobians", choices=("fej", "standard"), default="fej")
+    m.add_argument("--odometry-scale", type=float, nargs=2, metavar=("SPEED", "YAW_RATE"),
+                   help="true / commanded motion (default: the calibration of docs/real-data.md)")
     m.add_argument("--estimate-noise", action="store_true",
                    help="estimate the noise (maximum likelihood of the range-bearing filter's innovations) and print it")
     m.add_argument("--out", required=True, metavar="FILE.json", help="the final map and the score")
@@ -37,6 +39,8 @@ def main(args) -> int:
         print(f"note: {ds.survey_note}", file=sys.stderr)
     rc = mrclam.RunConfig(initializer=args.initializer, with_range=args.with_range,
                           duration=args.duration, jacobians=args.jacobians, range_for=args.range_for)
+    if args.odometry_scale:
+        rc.odometry_scale = tuple(args.odometry_scale)
     if args.estimate_noise:
         best, _ = mrclam.estimate_noise(ds, rc, log=lambda s: print(s, file=sys.stderr))
         rho = mrclam.innovation_correlation(mrclam.run(ds, best).statuses)

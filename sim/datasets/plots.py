@@ -47,7 +47,8 @@ def map_plot(res: dict, survey: dict | None, path: str) -> None:
         e = _ellipse(ma, Pa)
         ax.plot(e[0], e[1], "-", color="tab:blue", lw=0.8)
         ax.plot(*ma, "o", color="tab:blue", ms=3)
-        ax.annotate(str(s), ma, fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.annotate(str(s), ma, fontsize=7, xytext=(4, 4), textcoords="offset points",
+                    bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.3))
     sc = res.get("score", {})
     title = f"MR.CLAM robot {res['robot']}, {res['initializer']}{' + range' if res['with_range'] else ', bearings only'}"
     if "rmse" in sc:
