@@ -1,4 +1,4 @@
-"""The ``bslam`` command: run | sim | echo | record | replay | demo | config | health | eval."""
+"""The ``bslam`` command: run | sim | echo | record | replay | view | demo | config | health | eval."""
 from __future__ import annotations
 
 import argparse
@@ -185,6 +185,15 @@ def main(argv: list[str] | None = None) -> int:
     _add_run_flags(p_rep)
     p_rep.add_argument("--out", help="write every output message (msgpack stream) to this file")
 
+    p_view = sub.add_parser("view", help="live view of a running service in a web browser (the view extra)")
+    _add_tool_flags(p_view)
+    p_view.add_argument("--save", metavar="FILE.rrd", help="also save the stream as a Rerun recording")
+    p_view.add_argument("--open", metavar="FILE.rrd", help="serve a saved recording instead (no zenoh)")
+    p_view.add_argument("--web-port", type=int, default=9090, help="the viewer page's HTTP port (default 9090)")
+    p_view.add_argument("--grpc-port", type=int, default=9876, help="the data's port (Rerun gRPC, default 9876)")
+    p_view.add_argument("--bind", default="127.0.0.1", help="address the data is served on (default loopback)")
+    p_view.add_argument("--duration", type=float, help="stop after this many wall seconds")
+
     p_demo = sub.add_parser("demo", help="service + simulator + live view, then plots")
     p_demo.add_argument("--scenario", default="webmap")
     p_demo.add_argument("--seed", type=int, default=0)
@@ -193,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     p_demo.add_argument("--port", type=int, default=0, help="loopback port (default: a free one)")
     p_demo.add_argument("--out", default="out/demo")
     p_demo.add_argument("--no-view", action="store_true", help="no live terminal view")
+    p_demo.add_argument("--no-browser-view", action="store_true", help="do not start bslam view (the web view)")
+    p_demo.add_argument("--web-port", type=int, default=9090, help="bslam view's page port (default 9090)")
+    p_demo.add_argument("--grpc-port", type=int, default=9876, help="bslam view's data port (default 9876)")
 
     p_cfg = sub.add_parser("config", help="configuration")
     p_cfg.add_argument("--print-defaults", action="store_true")
@@ -249,6 +261,13 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"inputs": result["inputs"], "t": s["t"], "x": s["x"], "y": s["y"], "psi": s["psi"],
                           "landmarks": len(result["map"]["landmarks"]), "rejected": result["rejected"]}))
         return 0
+    if args.command == "view":
+        from . import view
+
+        if args.open:
+            return view.open_recording(args.open, args.bind, args.web_port, args.grpc_port, args.duration)
+        return view.run_view(_keys(args), _tool_zenoh(args), args.bind, args.web_port, args.grpc_port,
+                             args.save, args.duration)
     if args.command == "demo":
         from .demo import run_demo
 

@@ -1,7 +1,8 @@
 """``bslam demo``: the service and the simulator as separate processes, a live view, plots.
 
 No router, configuration file or network beyond loopback: the service listens on a free
-loopback port, the simulator and this view connect to it.
+loopback port, the simulator, the web view (``bslam view``, when the ``view`` extra is
+installed) and this terminal view connect to it.
 """
 from __future__ import annotations
 
@@ -24,6 +25,40 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def port_or_free(preferred: int) -> int:
+    """``preferred`` if nothing listens there (an address to remember), else a free port."""
+    try:
+        with socket.socket() as s:
+            s.bind(("0.0.0.0", preferred))
+        return preferred
+    except OSError:
+        return free_port()
+
+
+def start_web_view(py: list[str], endpoint: str, args, out: Path, env: dict):
+    """``bslam view`` on the demo's service, saving to out/view.rrd; returns (process, address),
+    or (None, None) with the reason printed when the view extra is not installed or it fails."""
+    from .view import INSTALL_HINT, available
+
+    if not available():
+        print(f"web view: not started ({INSTALL_HINT}); then `make demo` serves it too", flush=True)
+        return None, None
+    web, grpc = port_or_free(args.web_port), port_or_free(args.grpc_port)
+    proc = subprocess.Popen(py + ["view", "--connect", endpoint, "--web-port", str(web), "--grpc-port", str(grpc),
+                                  "--save", str(out / "view.rrd")],
+                            env=env, stdout=subprocess.PIPE, stderr=open(out / "view.log", "w"), text=True)
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if "open http" in line:
+            return proc, line.split("open ", 1)[1].strip()
+    print(f"web view: did not start (see {out / 'view.log'})", flush=True)
+    proc.terminate()
+    return None, None
 
 
 class Scoreboard:
@@ -58,9 +93,11 @@ class Scoreboard:
         return t_true, e, dpsi
 
 
-def _view(board: Scoreboard, elapsed: float) -> str:
+def _view(board: Scoreboard, elapsed: float, address: str | None = None) -> str:
     s, d, m = board.state, board.diag, board.map
     lines = [f"bearing-slam demo  {elapsed:6.1f} s wall"]
+    if address:
+        lines.append(f"  live view: {address}")
     if s:
         lines.append(f"  t {s['t'] or 0:8.2f} s   status {s['status']:<15} x {s['x']:8.2f}  y {s['y']:8.2f}  psi {math.degrees(s['psi']):7.2f} deg")
         sx, sy = math.sqrt(s["cov"][18]), math.sqrt(s["cov"][24])
@@ -91,6 +128,10 @@ def run_demo(args) -> int:
     service = subprocess.Popen(py + ["run", "--listen", endpoint, "--latency", latency],
                                env=env, stdout=open(out / "service.log", "w"), stderr=subprocess.STDOUT)
     time.sleep(1.0)
+    view, address = (None, None) if args.no_browser_view else start_web_view(py, endpoint, args, out, env)
+    if address:
+        print(f"\n  live view: open {address}\n", flush=True)
+        time.sleep(2.0)  # a moment to open it before the vehicle starts
     session = open_session(client_config([endpoint]))
     board = Scoreboard()
     subs = [session.declare_subscriber(getattr(keys, n), (lambda n: lambda s: board.on(n, s.payload.to_bytes()))(n))
@@ -121,9 +162,9 @@ def run_demo(args) -> int:
             if live is not None:
                 from rich.text import Text
 
-                live.update(Text(_view(board, elapsed)))
+                live.update(Text(_view(board, elapsed, address)))
             elif not args.no_view and elapsed - last_print >= 5.0:
-                print(_view(board, elapsed), flush=True)
+                print(_view(board, elapsed, address), flush=True)
                 last_print = elapsed
             if truth_map is None and elapsed > 2.0:
                 truth_map = _get(session, keys.truth_map)
@@ -139,6 +180,9 @@ def run_demo(args) -> int:
         service.terminate()  # SIGTERM: the service publishes its last state and map
         service.wait(timeout=10)
         time.sleep(0.3)
+        if view is not None:
+            view.terminate()  # SIGTERM: it closes out/view.rrd
+            view.wait(timeout=10)
         for s in subs:
             s.undeclare()
         session.close()
@@ -146,7 +190,11 @@ def run_demo(args) -> int:
     files = plot_demo(board, truth_map, out)
     summary = summarize(board)
     print("final:", summary)
+    if view is not None:
+        files.append(out / "view.rrd")
     print("wrote", ", ".join(str(f) for f in files))
+    if view is not None:
+        print(f"the live view was {address}; to watch the run again: bslam view --open {out / 'view.rrd'}")
     return 0 if board.state else 1
 
 

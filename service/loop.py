@@ -153,7 +153,7 @@ class Service:
             self._dropped_seen = self.inbox.counters["dropped_overflow"]
             eng.health.event(Flag.OVERLOAD, eng.filt.t)
         for r in eng.take_results():
-            self._publish("status", protocol.status_message(r.t, r.statuses))
+            self._publish("status", protocol.status_message(r.t, r.statuses, r.pan, r.obs))
         self._publish("state", eng.state_message(now))
         if getattr(self.imu, "odometry_rate_hz", 0) > 0:
             t, xv, P = eng.last_output  # the estimate just published, not predicted again

@@ -249,15 +249,19 @@ def map_message(t, seq: int, landmarks: dict, pending: list) -> dict:
     return {"v": VERSION, "t": t, "seq": seq, "landmarks": lms, "initializing": cands}
 
 
-def status_message(t, statuses) -> dict:
+def status_message(t, statuses, pan: float | None = None, obs=()) -> dict:
     """One record per bearing of a fused frame: [id, kind, innovation, variance, nis,
-    test_ratio, fused, reason] (NaN where not applicable)."""
+    test_ratio, fused, reason, bearing] (NaN where not applicable), and the frame's ``pan``;
+    ``bearing`` is the measured one (``obs``: the frame's ``(id, bearing)`` pairs)."""
+    measured = dict(obs)
     return {
         "v": VERSION,
         "t": t,
-        "fields": ["id", "kind", "innovation", "variance", "nis", "test_ratio", "fused", "reason"],
+        "pan": None if pan is None else float(pan),
+        "fields": ["id", "kind", "innovation", "variance", "nis", "test_ratio", "fused", "reason", "bearing"],
         "records": [
-            [s.source_id, s.kind, s.innovation, s.innovation_variance, s.nis, s.test_ratio, s.fused, s.reason]
+            [s.source_id, s.kind, s.innovation, s.innovation_variance, s.nis, s.test_ratio, s.fused, s.reason,
+             float(measured.get(s.source_id, math.nan))]
             for s in statuses
         ],
     }
@@ -268,5 +272,10 @@ def truth_message(t, xv) -> dict:
             "x": float(xv[3]), "y": float(xv[4])}
 
 
-def truth_map_message(landmarks: dict) -> dict:
-    return {"v": VERSION, "landmarks": [[int(i), float(p[0]), float(p[1])] for i, p in sorted(landmarks.items())]}
+def truth_map_message(landmarks: dict, camera=None) -> dict:
+    """The simulator's true landmarks, and (``camera``: its CameraSpec) the camera's full
+    field of view ``fov`` (rad) and ``max_range`` (m), which a viewer draws."""
+    msg = {"v": VERSION, "landmarks": [[int(i), float(p[0]), float(p[1])] for i, p in sorted(landmarks.items())]}
+    if camera is not None:
+        msg["camera"] = {"fov": float(camera.fov), "max_range": float(camera.max_range)}
+    return msg

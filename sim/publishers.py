@@ -30,7 +30,7 @@ class SimPublisher:
         self.imu_pub = session.declare_publisher(keys.imu) if imu else None
         self.cam_pub = session.declare_publisher(keys.bearings) if camera else None
         self.truth_pub = session.declare_publisher(keys.truth) if truth else None
-        self._truth_map = protocol.pack(protocol.truth_map_message(run.landmarks))
+        self._truth_map = protocol.pack(protocol.truth_map_message(run.landmarks, run.scenario.camera))
         self._queryable = session.declare_queryable(keys.truth_map, self._on_query, complete=True) if truth else None
         self._queries: list = []
         self._i_imu = self._i_cam = 0

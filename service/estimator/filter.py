@@ -82,6 +82,8 @@ class FilterConfig:
 class FrameResult:
     t: float
     statuses: list[MeasurementStatus] = field(default_factory=list)
+    pan: float | None = None  # the frame's camera pan and bearings, for whoever shows them
+    obs: tuple = ()
 
 
 class EkfSlam:
@@ -206,7 +208,7 @@ class EkfSlam:
                 unmapped.append((lid, z))
                 continue
             rows.append(self.bearing_row(lid, "landmark", z, frame.pan, R, None, key))
-        result = FrameResult(frame.t)
+        result = FrameResult(frame.t, pan=frame.pan, obs=frame.obs)
         result.statuses += self.fuse(rows)
         if unmapped:
             result.statuses += self.initializer.process(self, frame.t, frame.pan, sigma, unmapped)
