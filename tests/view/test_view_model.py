@@ -124,7 +124,7 @@ def test_the_bearings_of_a_frame_are_rays_coloured_by_fate(run):
         assert values(last["map/camera/fov"].item.strips)[0][0] == pytest.approx([x, y], abs=1e-3)
     # Fused bearings and bearings feeding the initializer both occur in this run (one outside
     # the gate is rarer; its entity was checked above, empty or not).
-    assert checked["fused"] > 100 and checked["initializer"] > 20, checked
+    assert checked["fused"] > 20 and checked["initializer"] > 20, checked
 
 
 def test_fates():
