@@ -26,13 +26,13 @@ log = logging.getLogger("bslam.view")
 LEAVES = ("state", "map", "status", "diagnostics", "truth")
 #: Streams shown as their newest message per poll (``POLL_S``).
 DECIMATED = ("state", "status", "truth")
-POLL_S = 0.05
+POLL_S = 0.1
 INSTALL_HINT = "the live view needs the view extra: pip install -e '.[view]' (rerun-sdk)"
 
 
 def available() -> bool:
     try:
-        import rerun  # noqa: F401
+        from . import view_model  # noqa: F401  (imports rerun, quietly)
     except ImportError:
         return False
     return True
@@ -89,7 +89,7 @@ class LiveView:
         n = 0
         wall = time.monotonic()  # the arrival, to the poll interval: for the loop rate only
         batch = self.inbox.drain()
-        # The fast streams (state at the tick rate, truth and frames at k times their rate in a
+        # The fast streams (state at the tick rate, truth and frames at k times their rates in a
         # run at k times real time) only as their newest per poll: a browser fed every one falls
         # behind (on a software rasterizer, tens of seconds). Map and diagnostics: every one.
         newest = {leaf: i for i, (leaf, _) in enumerate(batch) if leaf in DECIMATED}

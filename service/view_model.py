@@ -19,12 +19,16 @@ from __future__ import annotations
 
 import bisect
 import math
+import warnings
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-import rerun as rr
-import rerun.blueprint as rrb
+
+# rerun-sdk 0.39 warns on every import under Python 3.10 (the floor here): once is in the docs.
+warnings.filterwarnings("ignore", message="Python 3.10 reaches end-of-life", category=DeprecationWarning)
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
 
 #: Colours (RGB) of the rays by fate, and of the other layers.
 FATE_COLOURS = {"fused": (40, 200, 80), "gated": (230, 50, 50), "initializer": (250, 190, 30)}
@@ -73,9 +77,9 @@ class ViewModel:
     """Turns messages into ``Log`` items; keeps only what it needs to draw the history
     (the trajectories, decimated) and the latest pose (for the camera's rays)."""
 
-    def __init__(self, trail_step: float = 0.1, trail_every: float = 1.0):
-        self.trail_step = trail_step  # s of data time between two points of a drawn path
-        self.trail_every = trail_every  # s of data time between two re-logs of a path
+    def __init__(self, trail_step: float = 0.1, trail_points: int = 10):
+        self.trail_step = trail_step  # s of data time between two points of a drawn path, at least
+        self.trail_points = trail_points  # new points between two re-logs of a path
         self.fov, self.max_range = DEFAULT_FOV, DEFAULT_RANGE
         self.pose: tuple[float, float, float] | None = None  # x, y, psi of the latest state
         self.truth: deque[tuple[float, float, float]] = deque(maxlen=200)  # recent (t, x, y)
@@ -260,23 +264,26 @@ class ViewModel:
 
 
 class _Path:
-    """A path drawn as one line strip: a point per ``trail_step`` of data time, re-logged
-    every ``trail_every`` (and the first time)."""
+    """A path drawn as one line strip: a point per ``trail_step`` of data time, re-logged whole
+    every ``trail_points`` new points (and at its first): about once a second of data time, and
+    no more often when messages come thinned out (a run at k times real time)."""
 
     def __init__(self):
         self.points: list[tuple[float, float]] = []
-        self.t_point = self.t_logged = -math.inf
+        self.t_point = -math.inf
+        self.n_logged = 0
 
     def add(self, t, x, y, vm: ViewModel, path: str, colour) -> list[Log]:
         if t < self.t_point:  # the clock went back (a restarted source): start a new path
-            self.points, self.t_logged = [], -math.inf
-        if t - self.t_point >= vm.trail_step - _EPS or not self.points:
-            self.points.append((x, y))
-            self.t_point = t
-        if t - self.t_logged >= vm.trail_every - _EPS or self.t_logged == -math.inf:
-            self.t_logged = t
-            return [Log(path, rr.LineStrips2D([self.points + [(x, y)]], colors=[colour], radii=[rr.Radius.ui_points(1.0)]), t)]
-        return []
+            self.points, self.n_logged = [], 0
+        if t - self.t_point < vm.trail_step - _EPS and self.points:
+            return []
+        self.points.append((x, y))
+        self.t_point = t
+        if self.n_logged and len(self.points) - self.n_logged < vm.trail_points:
+            return []
+        self.n_logged = len(self.points)
+        return [Log(path, rr.LineStrips2D([self.points], colors=[colour], radii=[rr.Radius.ui_points(1.0)]), t)]
 
 
 def blueprint() -> rrb.Blueprint:

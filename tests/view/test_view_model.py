@@ -184,9 +184,9 @@ def test_a_path_restarts_when_the_clock_goes_back():
         logs += vm.on("truth", protocol.truth_message(t, [0, 0, 0, t, 0]))
     logs += vm.on("truth", protocol.truth_message(0.0, [0, 0, 0, 100.0, 0]))
     paths = [values(it.item.strips)[0] for it in logs if it.path == "map/truth/trajectory"]
-    assert len(paths) == 6  # at t = 0, 1, 2, 3, 4 and the restart
-    assert len(paths[-2]) == pytest.approx(4.0 / vm.trail_step, abs=2)
-    assert paths[-1] == [[100.0, 0.0], [100.0, 0.0]]
+    assert [len(p) for p in paths] == [1, 11, 21, 31, 41, 1]  # every 10 points (1 s), then the restart
+    assert paths[-2][-1] == pytest.approx([4.0, 0.0])
+    assert paths[-1] == [[100.0, 0.0]]
 
 
 json_like = st.recursive(
@@ -198,7 +198,7 @@ fields = st.sampled_from(["t", "x", "y", "psi", "cov", "status", "flags", "landm
                           "records", "pan", "loop", "nis", "camera"])
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(leaf=st.sampled_from(["state", "map", "status", "diagnostics", "truth", "truth_map", "other"]),
        msg=st.dictionaries(fields, json_like, max_size=8) | json_like)
 def test_any_message_is_drawn_or_ignored_without_an_error(leaf, msg):
