@@ -44,9 +44,28 @@ def viewer_url(web_port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
     return f"http://{host}:{web_port}/?url={urllib.parse.quote(data, safe='')}"
 
 
+class PortInUse(RuntimeError):
+    pass
+
+
+def _check_free(bind: str, port: int, flag: str) -> None:
+    """rerun-sdk only logs a port it cannot listen on, then fails at the first flush: ask first."""
+    import socket
+
+    for host in {bind, "0.0.0.0"} if flag == "--web-port" else {bind}:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind((host, port))
+            except OSError as e:
+                raise PortInUse(f"cannot listen on {host}:{port} ({flag}): {e.strerror}; choose another with {flag}") from None
+
+
 def _serve(rec, bind: str, web_port: int, grpc_port: int, save: str | None, blueprint) -> str:
     import rerun as rr
 
+    _check_free(bind, grpc_port, "--grpc-port")
+    _check_free(bind, web_port, "--web-port")
     sinks = [rr.GrpcServerSink(bind_ip=bind, port=grpc_port)]
     if save:
         sinks.append(rr.FileSink(save))
@@ -138,7 +157,11 @@ def run_view(keys: Keys, zenoh_cfg: dict, bind: str = "127.0.0.1", web_port: int
     from .view_model import blueprint
 
     rec = rr.RecordingStream("bearing-slam", recording_id=f"{keys.prefix}/{keys.vehicle}/{time.time():.0f}")
-    url = _serve(rec, bind, web_port, grpc_port, save, blueprint())
+    try:
+        url = _serve(rec, bind, web_port, grpc_port, save, blueprint())
+    except PortInUse as e:
+        print(f"bslam view: {e}", file=sys.stderr)
+        return 1
     try:
         session = open_session(zenoh_cfg)
     except RuntimeError as e:
@@ -192,7 +215,11 @@ def open_recording(path: str, bind: str = "127.0.0.1", web_port: int = 9090, grp
         print(f"bslam view: cannot read {path}: {e}", file=sys.stderr)
         return 1
     rec = rr.RecordingStream("bearing-slam", recording_id=f"file:{path}")
-    url = _serve(rec, bind, web_port, grpc_port, None, blueprint())
+    try:
+        url = _serve(rec, bind, web_port, grpc_port, None, blueprint())
+    except PortInUse as e:
+        print(f"bslam view: {e}", file=sys.stderr)
+        return 1
     rr.send_chunks(stream, recording=rec)
     rec.flush()
     print(f"bslam view: {path}: open {url}", flush=True)

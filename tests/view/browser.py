@@ -87,6 +87,7 @@ class Browser:
         self._id = 0
         self.console: list[tuple[str, str]] = []  # (level, text)
         self.exceptions: list[str] = []
+        self.loaded = False
         for domain in ("Runtime", "Log", "Page"):
             self.call(f"{domain}.enable")
 
@@ -102,6 +103,8 @@ class Browser:
             self.console.append((p.get("type", ""), text))
         elif method == "Log.entryAdded":
             self.console.append((p["entry"].get("level", ""), p["entry"].get("text", "")))
+        elif method == "Page.loadEventFired":
+            self.loaded = True
         elif method == "Runtime.exceptionThrown":
             d = p.get("exceptionDetails", {})
             self.exceptions.append(f"{d.get('text')} {d.get('exception', {}).get('description', '')}")
@@ -130,8 +133,13 @@ class Browser:
         finally:
             self.ws.settimeout(60)
 
-    def open(self, url: str) -> None:
+    def open(self, url: str, timeout: float = 60.0) -> None:
+        """Navigate and wait for the page's load event (a screenshot before it finds no page)."""
+        self.loaded = False
         self.call("Page.navigate", url=url)
+        end = time.monotonic() + timeout
+        while not self.loaded and time.monotonic() < end:
+            self.pump(0.5)
 
     def evaluate(self, expression: str):
         r = self.call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)

@@ -30,9 +30,10 @@ from tests.service.conftest import free_port  # noqa: E402
 from tests.view.browser import Browser, ensure_chromium  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
-SPEED = 10.0
-PLAY_S = 22.0  # wall seconds of the run the browser watches (220 s of simulated time)
-RENDER_WAIT_S = 60.0  # at most this much longer for the browser to draw the map
+SPEED = 4.0  # faster starves a service that shares two busy cores with the browser
+MIN_LANDMARKS = 8  # the run plays until the service has mapped this many (~15 s on an idle machine)
+PLAY_MAX_S = 150.0  # or this many wall seconds have passed (a starved service lags far behind)
+RENDER_WAIT_S = 60.0  # then at most this long for the browser to draw the map
 PY = [sys.executable, "-m", "service"]
 
 
@@ -119,20 +120,28 @@ def live(tmp_path_factory):
             result["why_no_browser"] = why
         else:
             # The page first (its WebAssembly takes a while to start on a busy machine), then the run.
-            browser = Browser(chromium)
+            browser = Browser(chromium, width=1200, height=760)
             t0 = time.monotonic()
             browser.open(result["address"])
             while time.monotonic() - t0 < 60 and not browser.evaluate("!!document.querySelector('canvas')"):
                 browser.pump(1.0)
-            browser.pump(3.0)
-            print(f"viewer page up after {time.monotonic() - t0:.1f} s", flush=True)
+            # The first frame compiles the viewer's shaders in software (~50 s on two busy cores;
+            # later screenshots take 2-3 s): a first screenshot waits for it.
+            while True:
+                browser.screenshot(str(shots / "view-empty.png"))
+                ui = screenshot_stats(shots / "view-empty.png")["colours"]
+                if ui > 300 or time.monotonic() - t0 > RENDER_WAIT_S + 60:
+                    break  # the viewer's panels, not its loading screen
+                browser.pump(2.0)
+            print(f"viewer drawn after {time.monotonic() - t0:.1f} s ({ui} colours)", flush=True)
         sim = start(["sim", "--connect", endpoint, "--speed", str(SPEED), "--linger", "30"], out / "sim.log")
-        if browser is None:
-            time.sleep(PLAY_S)
-        else:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < PLAY_MAX_S and (not maps or len(maps[-1]["landmarks"]) < MIN_LANDMARKS):
+            browser.pump(1.0) if browser else time.sleep(1.0)
+        print(f"{len(maps[-1]['landmarks']) if maps else 0} landmarks mapped after {time.monotonic() - t0:.1f} s", flush=True)
+        if browser is not None:
             try:
                 t0 = time.monotonic()
-                browser.pump(PLAY_S)
                 shot = shots / "view.png"
                 # A loaded machine's software rasterizer falls behind the stream: look again until
                 # the map is drawn, or RENDER_WAIT_S has passed (then the test says what it saw).
@@ -141,7 +150,7 @@ def live(tmp_path_factory):
                     stats = screenshot_stats(shot)
                     waited = time.monotonic() - t0
                     print(f"screenshot after {waited:.1f} s of the run: {stats['map']}", flush=True)
-                    if map_drawn(stats["map"]) or waited > PLAY_S + RENDER_WAIT_S:
+                    if map_drawn(stats["map"]) or waited > RENDER_WAIT_S:
                         break
                     browser.pump(3.0)
                 result["browser"] = {
@@ -231,7 +240,7 @@ def test_the_saved_recording_holds_the_run(live):
 
 def test_a_saved_recording_is_served_again(live, tmp_path):
     web, grpc = free_port(), free_port()
-    proc = start(["view", "--open", str(live["rrd"]), "--web-port", str(web), "--grpc-port", str(grpc), "--duration", "60"],
+    proc = start(["view", "--open", str(live["rrd"]), "--web-port", str(web), "--grpc-port", str(grpc), "--duration", "600"],
                  tmp_path / "open.log", stdout=subprocess.PIPE)
     try:
         address = wait_for_address(proc)
@@ -240,18 +249,22 @@ def test_a_saved_recording_is_served_again(live, tmp_path):
         chromium, why = ensure_chromium()
         if chromium is None:
             pytest.skip(f"served; no browser to look at it: {why}")
-        browser = Browser(chromium)
+        browser = Browser(chromium, width=1200, height=760)
+        shot = ROOT / "out" / "view" / "view-open.png"
         try:
             browser.open(address)
-            browser.pump(12.0)
-            shot = ROOT / "out" / "view" / "view-open.png"
-            browser.screenshot(str(shot))
+            t0 = time.monotonic()
+            while True:  # the first screenshot waits for the viewer's first frame (see above)
+                browser.screenshot(str(shot))
+                m = screenshot_stats(shot)["map"]
+                print(f"screenshot after {time.monotonic() - t0:.1f} s: {m}", flush=True)
+                # The recording's data, drawn: the true landmarks (static, so shown at any
+                # time) and the estimate (played from the start).
+                if (m["truth"] > 50 and m["estimate"] > 20) or time.monotonic() - t0 > RENDER_WAIT_S + 60:
+                    break
+                browser.pump(3.0)
         finally:
             browser.close()
-        m = screenshot_stats(shot)["map"]
-        print("screenshot", shot, m)
-        # The recording's data, drawn: the true landmarks (static, so shown at any time) and
-        # the estimate.
         assert m["truth"] > 50 and m["estimate"] > 20, m
     finally:
         assert stop(proc) == 0
@@ -262,3 +275,19 @@ def test_a_missing_recording_is_a_clear_error(tmp_path):
                                 "--grpc-port", str(free_port())], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
     assert "cannot read" in proc.stderr and "nope.rrd" in proc.stderr
+
+
+@pytest.mark.parametrize("flag", ["--grpc-port", "--web-port"])
+def test_a_port_in_use_is_a_clear_error(flag):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        ports = {"--grpc-port": str(free_port()), "--web-port": str(free_port()), flag: str(port)}
+        proc = subprocess.run(PY + ["view", "--connect", f"tcp/127.0.0.1:{free_port()}", "--duration", "1",
+                                    *[x for kv in ports.items() for x in kv]],
+                              capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert f"{port} ({flag})" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
