@@ -50,6 +50,7 @@ def start_web_view(py: list[str], endpoint: str, args, out: Path, env: dict):
                                   "--save", str(out / "view.rrd")],
                             env=env, stdout=subprocess.PIPE, stderr=open(out / "view.log", "w"), text=True)
     deadline = time.monotonic() + 30.0
+    assert proc.stdout is not None
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         if not line:
@@ -228,7 +229,7 @@ def plot_demo(board: Scoreboard, truth_map, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    files = []
+    files: list = []
     if not board.track:
         return files
     est = np.array([xv for _, xv, _ in board.track])

@@ -16,6 +16,7 @@ import logging
 import sys
 import time
 import urllib.parse
+from typing import Any
 
 from . import protocol
 from .protocol import Keys
@@ -66,7 +67,7 @@ def _serve(rec, bind: str, web_port: int, grpc_port: int, save: str | None, blue
 
     _check_free(bind, grpc_port, "--grpc-port")
     _check_free(bind, web_port, "--web-port")
-    sinks = [rr.GrpcServerSink(bind_ip=bind, port=grpc_port)]
+    sinks: list[Any] = [rr.GrpcServerSink(bind_ip=bind, port=grpc_port)]
     if save:
         sinks.append(rr.FileSink(save))
     rr.set_sinks(*sinks, default_blueprint=blueprint, recording=rec)

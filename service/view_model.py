@@ -22,6 +22,7 @@ import math
 import warnings
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -52,8 +53,13 @@ class Log:
     """One thing to log: ``path``, the archetype, and the data time (None: static)."""
 
     path: str
-    item: object
+    item: Any
     t: float | None
+
+
+def _ui(points: float) -> float:
+    """A radius in UI points (constant on screen at any zoom): rerun's negative radius."""
+    return -float(points)
 
 
 def ellipse(cx: float, cy: float, sxx: float, sxy: float, syy: float, k: float = 3.0) -> np.ndarray:
@@ -85,7 +91,7 @@ class ViewModel:
         self.truth: deque[tuple[float, float, float]] = deque(maxlen=200)  # recent (t, x, y)
         self._paths = {"estimate": _Path(), "truth": _Path()}
         self._status: tuple | None = None
-        self._diag_prev: tuple[float, int] | None = None  # wall arrival, ticks
+        self._diag_prev: tuple[float, float] | None = None  # wall arrival, ticks
         self.counts = {"state": 0, "map": 0, "status": 0, "diagnostics": 0, "truth": 0, "truth_map": 0}
 
     def truth_at(self, t: float, slack: float = 0.2):
@@ -123,7 +129,7 @@ class ViewModel:
         return out
 
     # --- messages --------------------------------------------------------------------------
-    def on(self, leaf: str, msg: dict, wall: float | None = None) -> list[Log]:
+    def on(self, leaf: str, msg: Any, wall: float | None = None) -> list[Log]:
         """One decoded message of ``leaf`` (state, map, status, diagnostics, truth, truth_map);
         ``wall``: its arrival (s, any monotonic clock; for the loop rate only)."""
         if not isinstance(msg, dict):
@@ -134,7 +140,7 @@ class ViewModel:
         self.counts[leaf] += 1
         return handler(msg, wall)
 
-    def _on_state(self, m: dict, wall) -> list[Log]:
+    def _on_state(self, m: Any, wall: float | None) -> list[Log]:
         t = m.get("t")
         x, y, psi, cov = m.get("x"), m.get("y"), m.get("psi"), m.get("cov")
         if not _finite(t, x, y, psi) or not isinstance(cov, list) or len(cov) != 25:
@@ -142,12 +148,12 @@ class ViewModel:
         self.pose = (x, y, psi)
         P = np.array(cov, dtype=float).reshape(5, 5)
         out = [
-            Log("map/estimate/vehicle", rr.Points2D([(x, y)], radii=[rr.Radius.ui_points(5.0)], colors=[ESTIMATE],
+            Log("map/estimate/vehicle", rr.Points2D([(x, y)], radii=[_ui(5.0)], colors=[ESTIMATE],
                                                     labels=[str(m.get("status", ""))]), t),
             Log("map/estimate/heading", rr.Arrows2D(origins=[(x, y)], vectors=[(4 * math.cos(psi), 4 * math.sin(psi))],
                                                     colors=[ESTIMATE]), t),
             Log("map/estimate/ellipse", rr.LineStrips2D([ellipse(x, y, P[3, 3], P[3, 4], P[4, 4])],
-                                                        colors=[ESTIMATE], radii=[rr.Radius.ui_points(1.5)]), t),
+                                                        colors=[ESTIMATE], radii=[_ui(1.5)]), t),
             Log("plots/sigma/position_m", rr.Scalars(math.sqrt(max(P[3, 3], P[4, 4], 0.0))), t),
         ]
         out += self._paths["estimate"].add(t, x, y, self, "map/estimate/trajectory", ESTIMATE)
@@ -162,7 +168,7 @@ class ViewModel:
             out.append(Log("log/status", rr.TextLog(f"{key[0]} {','.join(key[1]) or '-'}", level=level), t))
         return out
 
-    def _on_map(self, m: dict, wall) -> list[Log]:
+    def _on_map(self, m: Any, wall: float | None) -> list[Log]:
         t = m.get("t")
         if not _finite(t):
             return []
@@ -170,18 +176,18 @@ class ViewModel:
         cands = [r for r in m.get("initializing") or [] if isinstance(r, list) and len(r) == 4]
         placed = [r for r in cands if _finite(r[2], r[3])]
         out = [
-            Log("map/landmarks/points", rr.Points2D([(r[1], r[2]) for r in lms], radii=[rr.Radius.ui_points(3.5)], colors=[LANDMARK],
+            Log("map/landmarks/points", rr.Points2D([(r[1], r[2]) for r in lms], radii=[_ui(3.5)], colors=[LANDMARK],
                                                     labels=[str(r[0]) for r in lms], show_labels=True), t),
             Log("map/landmarks/ellipses", rr.LineStrips2D([ellipse(*r[1:]) for r in lms], colors=[LANDMARK],
-                                                          radii=[rr.Radius.ui_points(1.0)]), t),
-            Log("map/initializing", rr.Points2D([(r[2], r[3]) for r in placed], radii=[rr.Radius.ui_points(3.0)], colors=[CANDIDATE],
+                                                          radii=[_ui(1.0)]), t),
+            Log("map/initializing", rr.Points2D([(r[2], r[3]) for r in placed], radii=[_ui(3.0)], colors=[CANDIDATE],
                                                 labels=[f"{r[0]} ({r[1]})" for r in placed], show_labels=True), t),
             Log("plots/map/landmarks", rr.Scalars(len(lms)), t),
             Log("plots/map/initializing", rr.Scalars(len(cands)), t),
         ]
         return out
 
-    def _on_status(self, m: dict, wall) -> list[Log]:
+    def _on_status(self, m: Any, wall: float | None) -> list[Log]:
         t, pan = m.get("t"), m.get("pan")
         fields = m.get("fields") or []
         records = m.get("records") or []
@@ -203,7 +209,7 @@ class ViewModel:
         half = 0.5 * self.fov
         r = self.max_range
         edge = [(x + r * math.cos(axis + a), y + r * math.sin(axis + a)) for a in np.linspace(-half, half, 25)]
-        out.append(Log("map/camera/fov", rr.LineStrips2D([[(x, y), *edge, (x, y)]], colors=[CAMERA], radii=[rr.Radius.ui_points(1.0)]), t))
+        out.append(Log("map/camera/fov", rr.LineStrips2D([[(x, y), *edge, (x, y)]], colors=[CAMERA], radii=[_ui(1.0)]), t))
         rays: dict[str, list] = {k: [] for k in FATE_COLOURS}
         seen = set()
         for rec in rows:
@@ -214,21 +220,21 @@ class ViewModel:
             a = axis + z
             rays[fate(kind, bool(rec[col["fused"]]))].append([(x, y), (x + r * math.cos(a), y + r * math.sin(a))])
         for name, strips in rays.items():
-            out.append(Log(f"map/camera/{name}", rr.LineStrips2D(strips, colors=[FATE_COLOURS[name]], radii=[rr.Radius.ui_points(1.0)]), t))
+            out.append(Log(f"map/camera/{name}", rr.LineStrips2D(strips, colors=[FATE_COLOURS[name]], radii=[_ui(1.0)]), t))
         return out
 
-    def _on_diagnostics(self, m: dict, wall) -> list[Log]:
+    def _on_diagnostics(self, m: Any, wall: float | None) -> list[Log]:
         t = m.get("t")
-        loop = m.get("loop") if isinstance(m.get("loop"), dict) else {}
-        nis = m.get("nis") if isinstance(m.get("nis"), dict) else {}
+        loop: Any = m.get("loop") if isinstance(m.get("loop"), dict) else {}
+        nis: Any = m.get("nis") if isinstance(m.get("nis"), dict) else {}
         if not _finite(t):
             return []
         out = []
         for key, path in (("mean_recent", "plots/nis/recent_mean"), ("p95_recent", "plots/nis/recent_p95")):
             if _finite(nis.get(key)):
                 out.append(Log(path, rr.Scalars(nis[key]), t))
-        ticks = loop.get("ticks")
-        rate = loop.get("rate_hz")  # the service's average since its start
+        ticks: Any = loop.get("ticks")
+        rate: Any = loop.get("rate_hz")  # the service's average since its start
         if wall is not None and _finite(ticks):
             if self._diag_prev is not None and wall > self._diag_prev[0] and ticks >= self._diag_prev[1]:
                 rate = (ticks - self._diag_prev[1]) / (wall - self._diag_prev[0])  # over the last interval
@@ -241,25 +247,25 @@ class ViewModel:
             out.append(Log("plots/misses/deadline_misses", rr.Scalars(loop["deadline_misses"]), t))
         return out
 
-    def _on_truth(self, m: dict, wall) -> list[Log]:
+    def _on_truth(self, m: Any, wall: float | None) -> list[Log]:
         t, x, y, psi = m.get("t"), m.get("x"), m.get("y"), m.get("psi")
         if not _finite(t, x, y, psi):
             return []
         if self.truth and t < self.truth[-1][0]:
             self.truth.clear()  # a restarted simulator
         self.truth.append((t, x, y))
-        out = [Log("map/truth/vehicle", rr.Points2D([(x, y)], radii=[rr.Radius.ui_points(3.0)], colors=[TRUTH]), t)]
+        out = [Log("map/truth/vehicle", rr.Points2D([(x, y)], radii=[_ui(3.0)], colors=[TRUTH]), t)]
         out += self._paths["truth"].add(t, x, y, self, "map/truth/trajectory", TRUTH)
         return out
 
-    def _on_truth_map(self, m: dict, wall) -> list[Log]:
+    def _on_truth_map(self, m: Any, wall: float | None) -> list[Log]:
         cam = m.get("camera") if isinstance(m.get("camera"), dict) else {}
         if _finite(cam.get("fov")) and cam["fov"] > 0:
             self.fov = float(cam["fov"])
         if _finite(cam.get("max_range")) and cam["max_range"] > 0:
             self.max_range = float(cam["max_range"])
         lms = [r for r in m.get("landmarks") or [] if isinstance(r, list) and len(r) == 3 and _finite(r[1], r[2])]
-        return [Log("map/truth/landmarks", rr.Points2D([(r[1], r[2]) for r in lms], radii=[rr.Radius.ui_points(2.5)], colors=[TRUTH],
+        return [Log("map/truth/landmarks", rr.Points2D([(r[1], r[2]) for r in lms], radii=[_ui(2.5)], colors=[TRUTH],
                                                        labels=[str(r[0]) for r in lms], show_labels=False), None)]
 
 
@@ -283,7 +289,7 @@ class _Path:
         if self.n_logged and len(self.points) - self.n_logged < vm.trail_points:
             return []
         self.n_logged = len(self.points)
-        return [Log(path, rr.LineStrips2D([self.points], colors=[colour], radii=[rr.Radius.ui_points(1.0)]), t)]
+        return [Log(path, rr.LineStrips2D([self.points], colors=[colour], radii=[_ui(1.0)]), t)]
 
 
 def blueprint() -> rrb.Blueprint:

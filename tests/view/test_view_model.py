@@ -46,7 +46,7 @@ def run():
             msgs.append(("truth", protocol.truth_message(next_truth, sim.truth_at(next_truth))))
             next_truth += 0.1
         for r in engine.take_results():
-            msgs.append(("status", protocol.status_message(r.t, r.statuses, r.pan, r.obs)))
+            msgs.append(("status", protocol.status_message(r.t, r.statuses, r.sample)))
         if i % 5 == 0:
             msgs.append(("state", engine.state_message()))
         if i % 50 == 0:
