@@ -127,7 +127,7 @@ class Service:
             self._dropped_seen = dropped
             eng.health.event(Flag.OVERLOAD, eng.filt.t)
         for r in eng.take_results():
-            outputs.publish("status", protocol.status_message(r.t, r.statuses))
+            outputs.publish("status", protocol.status_message(r.t, r.statuses, r.sample))
         outputs.publish("state", eng.state_message(now))
         t, xv, P = eng.last_output  # the estimate just published, not predicted again
         if t is not None:
