@@ -29,7 +29,8 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         s, nis = r["score"], r["score"]["nis"]
         run = "range + bearing (yardstick)" if r["with_range"] else r["initializer"] + (
-            ", standard Jacobians" if r.get("jacobians") == "standard" else "")
+            ", standard Jacobians" if r.get("jacobians") == "standard" else "") + (
+            ", the mean calibration" if r.get("pooled_scale") else "")
         end = s.get("with_features_at_end")
         out.append(" | ".join([
             f"| {r['robot']}", run, str(s["mapped"]), f(s.get("rmse")), f(s.get("median")), f(s.get("max")),
@@ -57,18 +58,20 @@ def main() -> int:
         ds = mrclam.load(args.dir, robot)
         # With range every new landmark is placed from its first range and bearing: the
         # initializer never acts, so one range-bearing run per robot is the yardstick.
-        runs = [*((n, False, "fej") for n in NAMES), ("inverse-depth", False, "standard"), ("constrained", True, "fej")]
-        for init, with_range, jacobians in runs:
-            rc = mrclam.RunConfig(initializer=init, with_range=with_range, jacobians=jacobians)
+        runs = [*((n, False, "fej", None) for n in NAMES), ("inverse-depth", False, "standard", None),
+                ("inverse-depth", False, "fej", mrclam.ODOMETRY_SCALE_MEAN), ("constrained", True, "fej", None)]
+        for init, with_range, jacobians, scale in runs:
+            rc = mrclam.RunConfig(initializer=init, with_range=with_range, jacobians=jacobians, odometry_scale=scale)
             t = time.perf_counter()
             rr = mrclam.run(ds, rc)
             res = mrclam.result_json(ds, rc, rr)
             res.pop("trajectory")
             res["seconds"] = round(time.perf_counter() - t, 1)
             res["jacobians"] = jacobians
+            res["pooled_scale"] = scale is not None
             rows.append(res)
             print(mrclam.format_score(res), flush=True)
-            if args.figures and jacobians == "fej" and (init == "inverse-depth" or with_range):
+            if args.figures and jacobians == "fej" and scale is None and (init == "inverse-depth" or with_range):
                 stem = f"{args.figures}/mrclam_r{robot}_{'range' if with_range else init}"
                 full = mrclam.result_json(ds, rc, rr)
                 plots.map_plot(full, ds.survey, f"{stem}_map.png")
@@ -90,9 +93,9 @@ def main() -> int:
                 sens.append({"robot": robot, "change": f"{key} x{f}", "mapped": s["mapped"], "rmse": s.get("rmse"),
                              "with_features_at_end": s.get("with_features_at_end")})
                 print(sens[-1], flush=True)
-    bo = [r["score"].get("rmse", float("inf")) for r in rows if not r["with_range"] and r["jacobians"] == "fej"]
+    bo = [r["score"].get("rmse", float("inf")) for r in rows if not r["with_range"] and r["jacobians"] == "fej" and not r["pooled_scale"]]
     summary = {"bearings_only_median_rmse": statistics.median(bo), "bearings_only_max_rmse": max(bo),
-               "all_15_mapped": all(r["score"]["mapped"] == 15 for r in rows if not r["with_range"] and r["jacobians"] == "fej")}
+               "all_15_mapped": all(r["score"]["mapped"] == 15 for r in rows if not r["with_range"] and r["jacobians"] == "fej" and not r["pooled_scale"])}
     print(json.dumps(summary))
     print(markdown(rows))
     Path(args.json).write_text(json.dumps({"command": " ".join(sys.argv), "runs": rows, "summary": summary,

@@ -37,15 +37,18 @@ FRAME_WINDOW = 0.0025  # s
 #: relative to what every robot observes (docs/real-data.md#the-survey). Identified by value.
 DATASET1_SWAP = {11: (3.15071999, 2.38294871), 17: (0.03596156, -2.84396626)}
 
-#: Noise and calibration estimated from the data, the mean of robots 1 and 2
+#: Noise estimated from the data, the mean of robots 1 and 2
 #: (docs/real-data.md#noise-and-calibration-from-the-data): the bearing standard deviation (the
-#: white-noise equivalent of the correlated errors), the range's, the odometry densities
-#: (forward speed m/s/sqrt(Hz), yaw rate rad/s/sqrt(Hz), lateral slip m/s/sqrt(Hz)) and the
-#: odometry scale (the robots travel and turn less than commanded: true = scale x commanded).
+#: white-noise equivalent of the correlated errors), the range's, and the odometry densities
+#: (forward speed m/s/sqrt(Hz), yaw rate rad/s/sqrt(Hz), lateral slip m/s/sqrt(Hz)).
 SIGMA_BEARING = 0.02
 SIGMA_RANGE = 0.13
 ODOMETRY_DENSITY = (0.056, 0.063, 0.01)
-ODOMETRY_SCALE = (0.95, 0.90)
+#: The odometry calibration, true = scale x commanded (forward speed, yaw rate): a property of
+#: each robot (its motors), estimated per robot from its own range-bearing run; a robot not
+#: calibrated here gets the mean.
+ODOMETRY_SCALE = {1: (0.94, 0.92), 2: (0.96, 0.78)}
+ODOMETRY_SCALE_MEAN = (0.95, 0.85)
 #: The longest motion interval predicted in one step; longer gaps (the files have up to ~1 s)
 #: are split so the command is held over them.
 MAX_STEP = 0.5
@@ -220,7 +223,7 @@ class RunConfig:
     sigma_bearing: float = SIGMA_BEARING
     sigma_range: float = SIGMA_RANGE
     odometry_density: tuple[float, float, float] = ODOMETRY_DENSITY
-    odometry_scale: tuple[float, float] = ODOMETRY_SCALE
+    odometry_scale: tuple[float, float] | None = None  # None: ODOMETRY_SCALE of the robot
     jacobians: str = "fej"
     duration: float | None = None  # s of data from the first odometry record, None = all
     #: s: fuse the ranges during the first this many seconds only (a diagnostic: the map's
@@ -237,6 +240,10 @@ class RunResult:
     counters: Counter
 
 
+def scale_of(ds: Dataset, rc: RunConfig) -> tuple[float, float]:
+    return tuple(rc.odometry_scale or ODOMETRY_SCALE.get(ds.robot, ODOMETRY_SCALE_MEAN))
+
+
 def run(ds: Dataset, rc: RunConfig, progress=None) -> RunResult:
     cfg = FilterConfig(
         sigma_bearing=rc.sigma_bearing,
@@ -247,7 +254,7 @@ def run(ds: Dataset, rc: RunConfig, progress=None) -> RunResult:
     )
     params = initializer_params(rc.initializer) if rc.initializer_params is None else rc.initializer_params
     init = make_initializer(rc.initializer, **params)
-    filt = EkfSlam(cfg, init, motion=OdometryMotion(rc.odometry_density, rc.odometry_scale),
+    filt = EkfSlam(cfg, init, motion=OdometryMotion(rc.odometry_density, scale_of(ds, rc)),
                    updates=[BearingUpdate(rc.sigma_range)])
     counters: Counter = Counter(ds.counters)
     odo = ds.odometry
@@ -381,7 +388,7 @@ def result_json(ds: Dataset, rc: RunConfig, rr: RunResult) -> dict:
         "initializer": rc.initializer,
         "with_range": rc.with_range,
         "noise": {"sigma_bearing": rc.sigma_bearing, "sigma_range": rc.sigma_range,
-                  "odometry_density": list(rc.odometry_density)},
+                  "odometry_density": list(rc.odometry_density), "odometry_scale": list(scale_of(ds, rc))},
         "duration": float(ds.odometry[-1, 0] - ds.odometry[0, 0]) if rc.duration is None else rc.duration,
         "trajectory": rr.trajectory[:: max(1, len(rr.trajectory) // 2000)].round(4).tolist(),
         "counters": dict(sorted(rr.counters.items())),
@@ -417,7 +424,7 @@ def format_score(res: dict) -> str:
 #: odometry scale factors: the values it tries).
 NOISE_KEYS = ("scale_v", "scale_w", "sigma_bearing", "sigma_range", "density_v", "density_w")
 NOISE_STEPS = (0.5, 0.7, 1.0, 1.4, 2.0)
-SCALE_STEPS = (0.88, 0.9, 0.92, 0.94, 0.96, 1.0)
+SCALE_STEPS = (0.72, 0.76, 0.8, 0.84, 0.88, 0.9, 0.92, 0.94, 0.96, 1.0)
 
 
 def innovation_nll(statuses) -> float:
@@ -449,7 +456,7 @@ def estimate_noise(ds: Dataset, start: RunConfig, passes: int = 1, log=print) ->
     ground truth: the robot's own odometry, bearings and ranges), by coordinate search over
     ``NOISE_KEYS``: the odometry scale factors, then the noise. The lateral slip density stays
     at its small default (it only keeps the vehicle block positive definite)."""
-    best = replace(start, with_range=True)
+    best = replace(start, with_range=True, odometry_scale=scale_of(ds, start))
     cache: dict = {}
     history = []
 

@@ -95,7 +95,7 @@ def test_alignment_recovers_a_known_rigid_transform():
 
 def test_range_bearing_maps_the_excerpt(data_dir):
     # Measured on this excerpt: 14 of 15 landmarks (subject 19 is not seen in the first 240 s),
-    # map RMSE 0.068 m, max 0.121 m. Bound: the goal of 0.15 m for the RMSE (docs/real-data.md).
+    # map RMSE 0.066 m, max 0.127 m. Bound: the goal of 0.15 m for the RMSE (docs/real-data.md).
     ds = mrclam.load(data_dir, 1)
     rr = mrclam.run(ds, mrclam.RunConfig(with_range=True))
     s = mrclam.score(rr.filt.landmark_estimates(), ds.survey, rr.statuses)
@@ -105,8 +105,8 @@ def test_range_bearing_maps_the_excerpt(data_dir):
 
 def test_bearings_only_inverse_depth_maps_the_excerpt_through_the_command(data_dir, capsys):
     # Measured on this excerpt: 4 landmarks converted from inverse depth by 240 s, map RMSE
-    # 0.286 m. The bound (0.4 m) is above that and well below what odometry alone gives by then:
-    # dead reckoning over the excerpt ends 1.2 m and 31 deg away from the range-bearing
+    # 0.295 m. The bound (0.4 m) is above that and well below what odometry alone gives by then:
+    # dead reckoning over the excerpt ends 0.9 m and 33 deg away from the range-bearing
     # filter's pose, which would put landmarks a metre or more off.
     out = data_dir / "map.json"
     assert bslam(["dataset", "mrclam", str(data_dir), "--robot", "1", "--initializer", "inverse-depth",
