@@ -39,5 +39,12 @@ soak: $(STAMP)
 	$(BIN)/python bench/soak_checkpoint.py --cycles 100 --json docs/soak-checkpoint.json
 	$(BIN)/python bench/soak_load.py --seconds 30 --out docs/soak-load.json
 
+# The benchmark suite (docs/benchmarks.md, docs/benchmarks.json, docs/figures/bench_*.png): kernels
+# against filterpy and the floors, the service through zenoh, latency, memory, accuracy per CPU
+# second. ~10-15 minutes; LONG=600 gives the issue's 10-minute memory run (default 120 s).
+LONG ?= 120
+bench: $(STAMP)
+	$(BIN)/python bench/benchmarks.py --long-seconds $(LONG)
+
 clean:
 	rm -rf $(VENV) out .pytest_cache
