@@ -67,21 +67,14 @@ def run_kernels(sizes, base_reps: int, fp_reps: int, show: bool) -> tuple[list, 
     for n in sizes:
         reps = reps_for(n, base_reps)
         r = pk.filter_kernels(n, reps)
-        fl = pk.floors(r["state_dim"], reps)
         fp = pk.filterpy_kernels(r, max(2, fp_reps if n <= 200 else max(2, fp_reps // 2)))
         if n == sizes[-1]:
             profile = profile_frames(r)
         for k in ("scene", "snap", "frame_obj", "init_frame_obj"):
             r.pop(k)
-        r.update(fl)
         r["filterpy_step"] = fp["step"]
-        f, i = r["frame"]["median_ms"], r["frame_initializing"]["median_ms"]
-        r["ratios"] = {
-            "frame_over_rank10": f / fl["rank10"]["median_ms"],
-            "frame_over_copy": f / fl["copy"]["median_ms"],
-            "initializing_over_frame": i / f,
-            "filterpy_over_step": fp["step"]["median_ms"] / r["step"]["median_ms"],
-        }
+        # filterpy takes seconds a call at large sizes: its ratio is of medians, not per round.
+        r["ratios"]["filterpy_over_step"] = fp["step"]["median_ms"] / r["step"]["median_ms"]
         rows.append(r)
         if bar:
             bar.update()
@@ -285,7 +278,8 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
          f"Machine: {m['cpu']}, {m['cores']} cores shared with other jobs (load average {m['loadavg_start']} at the "
          f"start, {m.get('loadavg_end')} at the end), Python {m['python']}, numpy {m['numpy']}, scipy {m['scipy']}, "
          f"OPENBLAS_NUM_THREADS={m['OPENBLAS_NUM_THREADS']}. Each figure is the median (and minimum) over repeated calls on "
-         "the same restored state; every ratio is of figures from this run.", ""]
+         "the same restored state; the kernels and the floors are timed round-robin (one call of each per round) and "
+         "each ratio is the median of the per-round ratios, so a load on the shared machine falls on both sides alike.", ""]
     L += ["## Targets (issue 9)", "", "| target | measured | met |", "|---|---|---|"]
     for name, v, ok in targets(res):
         L.append(f"| {name} | {v} | {'yes' if ok else 'no' if ok is not None else '-'} |")

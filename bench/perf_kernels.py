@@ -61,6 +61,9 @@ def prepare_initializing_frame(scene: ps.Scene, max_frames: int = 400):
 
 
 def filter_kernels(n: int, reps: int, seed: int = 0, progress=None) -> dict:
+    """This filter's kernels and the floors at the same state size, timed round-robin (one call
+    of each per round) so that a load on the machine falls on all of them alike; each ratio is
+    the median of the per-round ratios."""
     scene = ps.build(n, seed)
     filt = scene.filt
     snap, init_frame, frame = prepare_initializing_frame(scene)
@@ -71,33 +74,50 @@ def filter_kernels(n: int, reps: int, seed: int = 0, progress=None) -> dict:
     it = iter(imu)
     predict = timed(lambda: filt.predict(next(it)), len(imu))
     restore()
-    ordinary = timed(lambda: filt.update(frame), reps, restore)
-    initializing = timed(lambda: filt.update(init_frame), reps, restore)
-    assert CANDIDATE_ID in filt.landmarks
-    restore()
     # predict + frame, as filterpy is timed: one IMU step then the frame at its time.
     step_imu = scene.circle.imu(t + 1.0 / ps.IMU_HZ)
     step_frame = type(frame)(step_imu.t, frame.pan, frame.obs)
-    step = timed(lambda: (filt.predict(step_imu), filt.update(step_frame)), reps, restore)
+    fl = Floors(filt.state.n)
+    kernels = {
+        "frame": (lambda: filt.update(frame), restore),
+        "frame_initializing": (lambda: filt.update(init_frame), restore),
+        "step": (lambda: (filt.predict(step_imu), filt.update(step_frame)), restore),
+        "copy": (fl.copy, None),
+        "rank10": (fl.rank_k, None),
+    }
+    times = {k: [] for k in kernels}
+    for _ in range(reps):
+        for name, (fn, before) in kernels.items():
+            times[name] += timed(fn, 1, before)
+    assert CANDIDATE_ID in filt.landmarks
     restore()
-    return {"landmarks": n, "state_dim": filt.state.n, "clones_of_candidate": clones,
-            "predict": stats(predict), "frame": stats(ordinary), "frame_initializing": stats(initializing),
-            "step": stats(step), "scene": scene, "snap": snap, "frame_obj": frame, "init_frame_obj": init_frame}
+    per_round = {k: np.array(v) for k, v in times.items()}
+    ratios = {
+        "frame_over_rank10": float(np.median(per_round["frame"] / per_round["rank10"])),
+        "frame_over_copy": float(np.median(per_round["frame"] / per_round["copy"])),
+        "initializing_over_frame": float(np.median(per_round["frame_initializing"] / per_round["frame"])),
+    }
+    out = {"landmarks": n, "state_dim": filt.state.n, "clones_of_candidate": clones, "predict": stats(predict),
+           "ratios": ratios, "scene": scene, "snap": snap, "frame_obj": frame, "init_frame_obj": init_frame}
+    out.update({k: stats(v) for k, v in times.items()})
+    return out
 
 
-# --- floors ------------------------------------------------------------------------------------
-def floors(n: int, reps: int, k: int = 10, seed: int = 1) -> dict:
-    rng = np.random.default_rng(seed)
-    A = rng.standard_normal((n, n))
-    B = np.empty_like(A)
-    U, V = rng.standard_normal((n, k)) * 1e-3, rng.standard_normal((n, k)) * 1e-3
-    copy = timed(lambda: np.copyto(B, A), reps)
+class Floors:
+    """The physical floors at state size ``n``, on tight arrays: one copy of P, and a dense
+    rank-k numpy update ``P -= U V^T`` (k = 10, a frame of 10 bearings)."""
 
-    def rank_k():
-        A[...] -= U @ V.T
+    def __init__(self, n: int, k: int = 10, seed: int = 1):
+        rng = np.random.default_rng(seed)
+        self.A = rng.standard_normal((n, n))
+        self.B = np.empty_like(self.A)
+        self.U, self.V = rng.standard_normal((n, k)) * 1e-3, rng.standard_normal((n, k)) * 1e-3
 
-    rk = timed(rank_k, reps)
-    return {"copy": stats(copy), f"rank{k}": stats(rk)}
+    def copy(self):
+        np.copyto(self.B, self.A)
+
+    def rank_k(self):
+        self.A -= self.U @ self.V.T
 
 
 # --- filterpy, fed the same models as a user would write them ----------------------------------

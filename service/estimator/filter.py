@@ -142,25 +142,36 @@ class EkfSlam:
             raise SampleError(f"expected a BearingFrame, got {type(frame).__name__}")
         if self.t is None or abs(frame.t - self.t) > TIME_TOLERANCE:
             raise TimeError(f"frame at {frame.t} but the filter is at {self.t}: predict to it first")
-        saved = self._save()
+        saved = self._save(with_state=False)
+        self.state.begin()
         try:
             result = self._update(frame)
             self.state.check_health()
         except NUMERICAL_ERRORS as e:
+            self.state.rollback()
             self._restore(saved)
             self.counters["frames_rolled_back"] += 1
             raise StateError(f"frame at {frame.t} rolled back: {e}") from None
+        except BaseException:
+            # Not a numerical fault (a bug): still never leave the state half-updated.
+            self.state.rollback()
+            self._restore(saved)
+            raise
+        self.state.commit()
         self.counters["frames"] += 1
         return result
 
-    def _save(self):
-        return (self.state.snapshot(), copy.deepcopy(self.initializer), dict(self.landmarks),
-                len(self.init_log), None if self._prior_xv is None else self._prior_xv.copy(),
-                Counter(self.counters))
+    def _save(self, with_state: bool = True):
+        """What an update changes; the state itself only if ``with_state`` (a frame uses the
+        state's own transaction instead of a copy of the covariance)."""
+        return (self.state.snapshot() if with_state else None, copy.deepcopy(self.initializer),
+                dict(self.landmarks), len(self.init_log),
+                None if self._prior_xv is None else self._prior_xv.copy(), Counter(self.counters))
 
     def _restore(self, saved) -> None:
         snap, initializer, landmarks, n_log, prior, counters = saved
-        self.state.restore(snap)
+        if snap is not None:
+            self.state.restore(snap)
         self.initializer = initializer
         self.landmarks = landmarks
         del self.init_log[n_log:]

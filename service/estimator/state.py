@@ -8,10 +8,17 @@ Prediction changes only the vehicle block and the vehicle-to-map cross block. Th
 is not touched per IMU sample: the product ``Phi`` of the vehicle transition matrices is
 accumulated and applied once, when anything next reads the covariance (exact, because the map
 is static and process noise enters only the vehicle block).
+
+Transactions (``begin``/``commit``/``rollback``) make an update all-or-nothing without copying the
+covariance: the first O(n^2) rewrite inside a transaction (a correction, a removal) writes its
+result into a second buffer, so the one it read stays intact as the rollback point; smaller
+in-place changes (the vehicle rows, appended blocks) are journalled. A correction touches each
+element once: the lower triangle in row blocks, mirrored to the upper one (exactly symmetric).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import bisect
+from dataclasses import dataclass, field
 from typing import Hashable
 
 import numpy as np
@@ -21,6 +28,37 @@ from .vehicle import N_VEHICLE
 
 class StateError(RuntimeError):
     """A request the state cannot honour (full, unknown block, unhealthy covariance)."""
+
+
+#: Rows per block of the symmetric update: a block's strip of P and of W stay in cache.
+UPDATE_BLOCK = 128
+
+
+def symmetric_downdate(src: np.ndarray, W: np.ndarray, dst: np.ndarray) -> None:
+    """``dst = src - W W^T`` for a symmetric ``src`` (``dst`` may be ``src``): the lower triangle
+    by row blocks (a strip by gemm, the diagonal block by numpy's syrk, which is symmetric), then
+    each strip is mirrored into the upper triangle. Every element is read and written once, and
+    the result is exactly symmetric."""
+    n = src.shape[0]
+    for r0 in range(0, n, UPDATE_BLOCK):
+        r1 = min(n, r0 + UPDATE_BLOCK)
+        Wb = W[r0:r1]
+        if r0:
+            np.subtract(src[r0:r1, :r0], Wb @ W[:r0].T, out=dst[r0:r1, :r0])
+            dst[:r0, r0:r1] = dst[r0:r1, :r0].T
+        np.subtract(src[r0:r1, r0:r1], Wb @ Wb.T, out=dst[r0:r1, r0:r1])
+
+
+@dataclass(slots=True)
+class _Transaction:
+    n: int
+    x: np.ndarray
+    blocks: dict
+    first: dict
+    phi: np.ndarray | None
+    base: np.ndarray  # the covariance buffer at begin(): left intact until commit
+    moved: bool = False  # the live covariance has moved to the other buffer
+    vehicle: tuple | None = field(default=None)  # journalled vehicle rows and columns of base
 
 
 @dataclass(slots=True)
@@ -44,6 +82,8 @@ class State:
         self.max_dim = int(max_dim)
         self._x = np.zeros(self.max_dim)
         self._P = np.zeros((self.max_dim, self.max_dim))
+        self._spare: np.ndarray | None = None  # the second buffer (allocated on first use)
+        self._txn: _Transaction | None = None
         self._x[:N_VEHICLE] = x0
         self._P[:N_VEHICLE, :N_VEHICLE] = P0
         self.n = N_VEHICLE
@@ -105,6 +145,7 @@ class State:
     # --- prediction --------------------------------------------------------------------------
     def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:
         """``P_vv <- F P_vv F^T + Q``; the cross block waits in ``Phi``."""
+        self._journal_vehicle()
         Pvv = self._P[:N_VEHICLE, :N_VEHICLE]
         Pvv[...] = F_x @ Pvv @ F_x.T + Q
         self._x[:N_VEHICLE] = xv_next
@@ -114,6 +155,7 @@ class State:
     def flush(self) -> None:
         if self._phi is None:
             return
+        self._journal_vehicle()
         n = self.n
         cross = self._P[:N_VEHICLE, N_VEHICLE:n]
         cross[...] = self._phi @ cross
@@ -156,50 +198,143 @@ class State:
 
     def remove(self, key: Hashable) -> None:
         """Drop a block (marginalize it out) and close the gap."""
-        b = self.block(key)
-        self.flush()
-        n, o, s = self.n, b.offset, b.size
-        tail = slice(o + s, n)
-        if o + s < n:
-            # numpy copes with the overlapping source and destination.
-            self._x[o : n - s] = self._x[tail]
-            self._P[o : n - s, :n] = self._P[tail, :n]
-            self._P[:n, o : n - s] = self._P[:n, tail]
-        self.n = n - s
-        del self._blocks[key]
-        del self._first[key]
-        for other in self._blocks.values():
-            if other.offset > o:
-                other.offset -= s
+        self.remove_many([key])
 
-    def apply_correction(self, dx: np.ndarray, K: np.ndarray, PHt: np.ndarray) -> None:
-        """``x += dx``; ``P -= K PHt^T`` (the rank-m EKF covariance change), kept symmetric."""
+    def remove_many(self, keys) -> None:
+        """Drop several blocks at once: the kept states move once, in order (one pass)."""
+        gone = sorted({k: self.block(k) for k in keys}.items(), key=lambda kv: kv[1].offset)
+        if not gone:
+            return
+        self.flush()
         n = self.n
+        # The kept index ranges, in order.
+        keep, start = [], 0
+        for _, b in gone:
+            if b.offset > start:
+                keep.append((start, b.offset))
+            start = b.offset + b.size
+        if start < n:
+            keep.append((start, n))
+        m = sum(e - s for s, e in keep)
+        src, dst = self._rewrite_buffers()
+        x = self._x
+        d = 0
+        for s, e in keep:
+            if d != s:
+                x[d : d + e - s] = x[s:e]
+            d += e - s
+        if src is dst:
+            # In place: rows up, then columns left; numpy copes with overlapping slices.
+            d = 0
+            for s, e in keep:
+                if d != s:
+                    dst[d : d + e - s, :n] = src[s:e, :n]
+                d += e - s
+            d = 0
+            for s, e in keep:
+                if d != s:
+                    dst[:m, d : d + e - s] = dst[:m, s:e]
+                d += e - s
+        else:
+            di = 0
+            for si, ei in keep:
+                dj = 0
+                for sj, ej in keep:
+                    dst[di : di + ei - si, dj : dj + ej - sj] = src[si:ei, sj:ej]
+                    dj += ej - sj
+                di += ei - si
+        self.n = m
+        removed = {k for k, _ in gone}
+        for k in removed:
+            del self._blocks[k]
+            del self._first[k]
+        # Blocks are replaced, never changed in place: a transaction keeps the old ones.
+        offsets = [g.offset for _, g in gone]
+        shifts = np.cumsum([g.size for _, g in gone]).tolist()
+        lowest = offsets[0]
+        for k, b in list(self._blocks.items()):
+            if b.offset > lowest:
+                self._blocks[k] = Block(b.offset - shifts[bisect.bisect_left(offsets, b.offset) - 1], b.size)
+
+    def apply_correction(self, dx: np.ndarray, W: np.ndarray) -> None:
+        """``x += dx``; ``P -= W W^T`` (the rank-m EKF covariance change, ``W = P H^T L^-T`` with
+        ``L L^T = S``), exactly symmetric."""
+        n = self.n
+        self.flush()
+        src, dst = self._rewrite_buffers()
+        symmetric_downdate(src[:n, :n], W, dst[:n, :n])
         self._x[:n] += dx
-        P = self._P[:n, :n]
-        P -= K @ PHt.T
-        P += P.T
-        P *= 0.5
 
     # --- transactions ------------------------------------------------------------------------
+    def begin(self) -> None:
+        """Start an all-or-nothing change: ``rollback`` returns to this point exactly."""
+        if self._txn is not None:
+            raise StateError("a transaction is already open")
+        n = self.n
+        self._txn = _Transaction(n, self._x[:n].copy(), dict(self._blocks), dict(self._first),
+                                 None if self._phi is None else self._phi.copy(), self._P)
+
+    def commit(self) -> None:
+        txn, self._txn = self._txn, None
+        if txn is not None and txn.moved:
+            self._spare = txn.base  # the next transaction's second buffer
+
+    def rollback(self) -> None:
+        txn, self._txn = self._txn, None
+        if txn is None:
+            raise StateError("no transaction to roll back")
+        if txn.moved:
+            self._spare, self._P = self._P, txn.base
+        if txn.vehicle is not None:
+            rows, cols = txn.vehicle
+            self._P[:N_VEHICLE, : txn.n] = rows
+            self._P[: txn.n, :N_VEHICLE] = cols
+        self.n = txn.n
+        self._x[: txn.n] = txn.x
+        self._blocks = txn.blocks
+        self._first = txn.first
+        self._phi = txn.phi
+
+    def _journal_vehicle(self) -> None:
+        """Before the vehicle rows and columns change in place inside a transaction."""
+        txn = self._txn
+        if txn is not None and not txn.moved and txn.vehicle is None:
+            txn.vehicle = (self._P[:N_VEHICLE, : txn.n].copy(), self._P[: txn.n, :N_VEHICLE].copy())
+
+    def _rewrite_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        """(source, destination) of an O(n^2) rewrite of the live covariance: in place, except
+        for the first one inside a transaction, which writes to the other buffer."""
+        txn = self._txn
+        if txn is None or txn.moved:
+            return self._P, self._P
+        if self._spare is None:
+            self._spare = np.zeros_like(self._P)  # calloc: pages are touched as the map grows
+        src, self._P, self._spare = self._P, self._spare, None
+        txn.moved = True
+        # The vehicle rows may have been journalled and changed in place in the old buffer:
+        # that is the source, and its journal restores it on a rollback.
+        return src, self._P
+
     def snapshot(self) -> "StateSnapshot":
-        """A copy of the live state, to restore if an update turns out unhealthy."""
+        """A copy of the live state (a known-good point to ``restore``, whatever happens since)."""
         n = self.n
         return StateSnapshot(
             n,
             self._x[:n].copy(),
             self._P[:n, :n].copy(),
-            {k: Block(b.offset, b.size) for k, b in self._blocks.items()},
+            dict(self._blocks),  # blocks are replaced, never changed in place
             dict(self._first),  # first estimates are replaced, never changed in place
             None if self._phi is None else self._phi.copy(),
         )
 
     def restore(self, snap: "StateSnapshot") -> None:
+        if self._txn is not None:
+            raise StateError("cannot restore a snapshot inside a transaction")
         n = snap.n
         self._x[:n] = snap.x
         self._P[:n, :n] = snap.P
         self.n = n
-        self._blocks = {k: Block(b.offset, b.size) for k, b in snap.blocks.items()}
+        self._blocks = dict(snap.blocks)
         self._first = dict(snap.first)
         self._phi = None if snap.phi is None else snap.phi.copy()
 
@@ -239,6 +374,7 @@ class State:
         """Add independent noise of standard deviations ``sigmas`` to the vehicle states: the
         covariance stays positive definite and the map and its correlations are kept."""
         self.flush()
+        self._journal_vehicle()
         v = np.square(np.asarray(sigmas, dtype=float))
         self._P[np.arange(N_VEHICLE), np.arange(N_VEHICLE)] += v
 

@@ -3,14 +3,15 @@
 A row is one scalar bearing whose Jacobian is non-zero only at a few state indices. The frame's
 rows are gated one by one on their marginal innovation variance, then the accepted ones are
 fused together: ``PHt = P[:, idx] H^T`` is O(n k) and the covariance change is the rank-m
-``P -= K PHt^T``, so a frame costs O(n^2 m), never O(n^3).
+``P -= W W^T`` with ``W = PHt L^-T`` (``L L^T = S``), applied to one triangle and mirrored,
+so a frame costs O(n^2 m), never O(n^3), and touches each covariance element once.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import solve_triangular
 
 from .state import State, StateError
 
@@ -84,14 +85,14 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
         return statuses
     S_a = S[np.ix_(a, a)]
     try:
-        c = cho_factor(S_a, lower=True, check_finite=False)
+        L = np.linalg.cholesky(S_a)
     except np.linalg.LinAlgError:
         raise StateError("innovation covariance is not positive definite") from None
-    PHt_a = PHt[:, a]
-    K = cho_solve(c, PHt_a.T, check_finite=False).T  # (n, m_a)
-    dx = K @ nu[a]
-    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dx))):
+    # K = PHt S^-1 = W L^-1, so K PHt^T = W W^T and K nu = W (L^-1 nu).
+    W = solve_triangular(L, PHt[:, a].T, lower=True, check_finite=False).T  # (n, m_a)
+    dx = W @ solve_triangular(L, nu[a], lower=True, check_finite=False)
+    if not (np.all(np.isfinite(W)) and np.all(np.isfinite(dx))):
         raise StateError("non-finite Kalman gain")
-    assert K.shape[0] == n
-    state.apply_correction(dx, K, PHt_a)
+    assert W.shape[0] == n
+    state.apply_correction(dx, np.ascontiguousarray(W))
     return statuses

@@ -46,8 +46,12 @@ def test_state_holds_exactly_the_landmarks_clones_and_features(short_run, name):
         # Clones belong to live candidates only: none leaks after initialization or a drop.
         live = sum(len(c.stored) for c in init.candidates.values())
         assert sum(k[0] == "clone" for k in keys) == live
-    np.testing.assert_allclose(filt.state.P, filt.state.P.T, atol=1e-12)
-    assert np.all(np.linalg.eigvalsh(filt.state.P) > -1e-9)
+    P = filt.state.P
+    np.testing.assert_allclose(P, P.T, atol=1e-12)
+    # Positive semi-definite, judged on the correlation matrix: first-pair's landmarks reach
+    # variances of 1e13, where eigvalsh of P itself resolves nothing below eps * 1e13 ~ 1e-3.
+    d = 1.0 / np.sqrt(np.diag(P))
+    assert np.all(np.linalg.eigvalsh(P * np.outer(d, d)) > -1e-9)
 
 
 def test_constrained_pairs_obey_the_constraint(short_run):

@@ -15,6 +15,8 @@ removed. The policies differ only in ``admissible`` and ``choose``:
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -136,6 +138,24 @@ class DelayedInitializer(Initializer):
         self.candidates: dict[int, Candidate] = {}
         self._clone_ids = itertools.count()
         self._n_clones = 0
+        #: source id -> (its stored clones, indices of the pair pending() chose among them): the
+        #: choice is redone only when the stored sightings change.
+        self._pending_choice: dict[int, tuple[tuple, tuple[int, int] | None]] = {}
+
+    def __deepcopy__(self, memo):
+        """A rollback point, made once per frame: the candidates are copied by hand (the generic
+        deepcopy of their sightings cost more than a small map's whole update), the frozen
+        parameters are shared, every other attribute is deep-copied."""
+        new = object.__new__(type(self))
+        memo[id(self)] = new
+        for name, value in self.__dict__.items():
+            if name == "candidates":
+                value = {lid: dataclasses.replace(c, stored=[copy.copy(s) for s in c.stored])
+                         for lid, c in value.items()}
+            elif name != "params":
+                value = copy.deepcopy(value, memo)
+            new.__dict__[name] = value
+        return new
 
     # --- policy hooks ------------------------------------------------------------------------
     def admissible(self, pair: PairEstimate) -> bool:
@@ -202,11 +222,26 @@ class DelayedInitializer(Initializer):
                 s.t += dt
 
     def pending(self, filt) -> list[Pending]:
+        """Each candidate's best stored pair, evaluated on the current state. Which pair is best
+        is decided again only for a candidate whose stored sightings changed since the last
+        call (O(its pairs)); the others cost one pair each (O(candidates), not O(pairs))."""
         out = []
+        choices = {}
         for cand in self.candidates.values():
             best = None
             if len(cand.stored) >= 2:
-                best = self.choose(self._admissible_stored_pairs(filt, cand), forced=True)
+                key = tuple(s.clone for s in cand.stored)
+                hit = self._pending_choice.get(cand.source_id)
+                if hit is not None and hit[0] == key:
+                    ij = hit[1]
+                    if ij is not None:
+                        pair = self._pair(filt, cand.stored[ij[0]], cand.stored[ij[1]])
+                        ok = pair is not None and self.admissible(pair)
+                        best = self.choose([pair] if ok else [], forced=True)
+                else:
+                    best = self.choose(self._admissible_stored_pairs(filt, cand), forced=True)
+                    ij = None if best is None else (_index(cand.stored, best.a), _index(cand.stored, best.b))
+                choices[cand.source_id] = (key, ij)
             out.append(
                 Pending(
                     cand.source_id,
@@ -216,6 +251,7 @@ class DelayedInitializer(Initializer):
                     None if best is None else best.cov.copy(),
                 )
             )
+        self._pending_choice = choices
         return out
 
     # --- internals ---------------------------------------------------------------------------
@@ -324,9 +360,8 @@ class DelayedInitializer(Initializer):
         return []
 
     def _discard(self, filt, cand: Candidate) -> None:
-        for s in cand.stored:
-            filt.state.remove(s.clone)
-            self._n_clones -= 1
+        filt.state.remove_many([s.clone for s in cand.stored])  # one pass, not one per clone
+        self._n_clones -= len(cand.stored)
         del self.candidates[cand.source_id]
 
     def _initialize(self, filt, cand, pair: PairEstimate, current: Sighting | None, trigger: str):
@@ -366,6 +401,10 @@ class DelayedInitializer(Initializer):
         if current is not None:
             statuses.append(_status(filt.t, lid, "initialized"))
         return statuses
+
+
+def _index(stored: list[Sighting], s: Sighting) -> int:
+    return next(i for i, x in enumerate(stored) if x is s)
 
 
 def _ray(x, pose_idx, s: Sighting) -> float:
