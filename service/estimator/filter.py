@@ -233,8 +233,8 @@ class EkfSlam:
             pose = st.x[list(POSE)]
             pose_lin = self._prior_xv[list(POSE)] if self.fej and self._prior_xv is not None else pose
         else:
-            blk = st.block(clone_key)
-            pose_idx = tuple(blk.indices)
+            o = st.block(clone_key).offset
+            pose_idx = (o, o + 1, o + 2)
             pose = st.mean(clone_key)
             pose_lin = st.first_estimate(clone_key) if self.fej else pose
         lm_off = st.block(lm_key).offset

@@ -142,6 +142,13 @@ class State:
             self.flush()
         return self._P[np.ix_(idx, idx)]
 
+    def sub_covs(self, idx) -> np.ndarray:
+        """``sub_cov`` of each row of ``idx`` (k, m), as one (k, m, m) array of copies."""
+        idx = np.asarray(idx, dtype=np.intp)
+        if idx.size and idx.min() < N_VEHICLE:
+            self.flush()
+        return self._P[idx[:, :, None], idx[:, None, :]]
+
     # --- prediction --------------------------------------------------------------------------
     def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:
         """``P_vv <- F P_vv F^T + Q``; the cross block waits in ``Phi``."""

@@ -51,12 +51,11 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     n = state.n
     m = len(rows)
     # Dense-in-columns H restricted to the union of touched indices.
-    cols = np.unique(np.concatenate([r.idx for r in rows]))
-    where = {int(c): j for j, c in enumerate(cols)}
+    flat_idx = np.concatenate([r.idx for r in rows])
+    cols, where = np.unique(flat_idx, return_inverse=True)
+    row_of = np.repeat(np.arange(m), [len(r.idx) for r in rows])
     H = np.zeros((m, cols.size))
-    for i, r in enumerate(rows):
-        for c, h in zip(r.idx, r.H):
-            H[i, where[int(c)]] += h
+    np.add.at(H, (row_of, where.reshape(-1)), np.concatenate([r.H for r in rows]))
     PHt = P[:, cols] @ H.T  # (n, m)
     S = H @ PHt[cols, :]
     S[np.diag_indices(m)] += [r.R for r in rows]

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..angles import wrap
-from ..triangulation import Intersection, intersect
+from ..triangulation import MIN_ABS_SIN, Intersection
 from ..updater import MeasurementStatus
 from ..vehicle import POSE
 from .base import InitRecord, Initializer, Pending, require_positive_fields
@@ -190,7 +190,7 @@ class DelayedInitializer(Initializer):
                 continue
             cand.last_t = t
             cand.seen += 1
-            pairs = [p for s in cand.stored if (p := self._pair(filt, s, current)) is not None]
+            pairs = [p for p in self._pairs(filt, [(s, current) for s in cand.stored]) if p is not None]
             admissible = [p for p in pairs if self.admissible(p)]
             choice = self.choose(admissible, forced=False)
             trigger = self.trigger
@@ -325,29 +325,66 @@ class DelayedInitializer(Initializer):
             self._store(filt, cand, current)
 
     def _pose_idx(self, filt, s: Sighting):
-        return POSE if s.clone is None else tuple(filt.state.block(s.clone).indices)
+        if s.clone is None:
+            return POSE
+        o = filt.state.block(s.clone).offset
+        return (o, o + 1, o + 2)
 
     def _pair(self, filt, a: Sighting, b: Sighting) -> PairEstimate | None:
-        x = filt.state.x
-        ia, ib = self._pose_idx(filt, a), self._pose_idx(filt, b)
-        ix = intersect(x[list(ia[1:])], _ray(x, ia, a), x[list(ib[1:])], _ray(x, ib, b))
-        if ix is None:
-            return None
-        idx = np.array(ia + ib)
-        P6 = filt.state.sub_cov(idx)
-        G_x = np.column_stack([ix.L_th1, ix.L_p1, ix.L_th2, ix.L_p2])
-        noise = a.sigma**2 * np.outer(ix.L_th1, ix.L_th1) + b.sigma**2 * np.outer(ix.L_th2, ix.L_th2)
-        cov = G_x @ P6 @ G_x.T + noise
-        G_rel = G_x.copy()
-        G_rel[:, 4:6] -= np.eye(2)  # d(L - p_b)
-        cov_relative = G_rel @ P6 @ G_rel.T + noise
-        var_alpha = P6[0, 0] + P6[3, 3] - 2.0 * P6[0, 3] + a.sigma**2 + b.sigma**2
-        return PairEstimate(
-            a, b, ix, idx, G_x, noise, cov, cov_relative, math.sqrt(max(var_alpha, 0.0))
-        )
+        return self._pairs(filt, [(a, b)])[0]
+
+    def _pairs(self, filt, pairs: list[tuple[Sighting, Sighting]]) -> list[PairEstimate | None]:
+        """The candidate point of each pair of sightings and its first-order covariance, all
+        pairs at once (the per-pair numpy calls on 2x6 matrices cost more than the arithmetic):
+        ``triangulation.intersect`` and ``G_x P6 G_x^T + noise`` vectorized over the pairs."""
+        if not pairs:
+            return []
+        st = filt.state
+        idx = np.array([self._pose_idx(filt, a) + self._pose_idx(filt, b) for a, b in pairs], dtype=np.intp)
+        X = st.x[idx]  # (k, 6): [psi_a, x_a, y_a, psi_b, x_b, y_b]
+        ab = np.array([(a.pan + a.z, b.pan + b.z, a.sigma, b.sigma) for a, b in pairs])
+        th1, th2 = X[:, 0] + ab[:, 0], X[:, 3] + ab[:, 1]
+        sn = np.sin(th2 - th1)
+        ok = np.abs(sn) >= MIN_ABS_SIN
+        sn = np.where(ok, sn, 1.0)
+        c1, s1, c2, s2 = np.cos(th1), np.sin(th1), np.cos(th2), np.sin(th2)
+        dx, dy = X[:, 4] - X[:, 1], X[:, 5] - X[:, 2]
+        r1 = (dx * s2 - dy * c2) / sn
+        r2 = (dx * s1 - dy * c1) / sn
+        k = len(pairs)
+        G = np.empty((k, 2, 6))  # dL/d[psi_a, x_a, y_a, psi_b, x_b, y_b]
+        G[:, 0, 0], G[:, 1, 0] = r1 * c2 / sn, r1 * s2 / sn  # L_th1 = r1 u2 / s
+        G[:, 0, 1], G[:, 0, 2] = -c2 * s1 / sn, c2 * c1 / sn  # L_p1 = u2 n1^T / s
+        G[:, 1, 1], G[:, 1, 2] = -s2 * s1 / sn, s2 * c1 / sn
+        G[:, 0, 3], G[:, 1, 3] = -r2 * c1 / sn, -r2 * s1 / sn  # L_th2 = -r2 u1 / s
+        G[:, 0, 4], G[:, 0, 5] = c1 * s2 / sn, -c1 * c2 / sn  # L_p2 = -u1 n2^T / s
+        G[:, 1, 4], G[:, 1, 5] = s1 * s2 / sn, -s1 * c2 / sn
+        P6 = st.sub_covs(idx)  # (k, 6, 6)
+        L_th1, L_th2 = G[:, :, 0], G[:, :, 3]
+        va, vb = ab[:, 2] ** 2, ab[:, 3] ** 2
+        noise = (va[:, None, None] * L_th1[:, :, None] * L_th1[:, None, :]
+                 + vb[:, None, None] * L_th2[:, :, None] * L_th2[:, None, :])
+        cov = G @ P6 @ G.transpose(0, 2, 1) + noise
+        G_rel = G.copy()
+        G_rel[:, 0, 4] -= 1.0  # d(L - p_b)
+        G_rel[:, 1, 5] -= 1.0
+        cov_relative = G_rel @ P6 @ G_rel.transpose(0, 2, 1) + noise
+        var_alpha = P6[:, 0, 0] + P6[:, 3, 3] - 2.0 * P6[:, 0, 3] + va + vb
+        sigma_alpha = np.sqrt(np.maximum(var_alpha, 0.0))
+        px, py = X[:, 1] + r1 * c1, X[:, 2] + r1 * s1
+        out: list[PairEstimate | None] = []
+        for i, (a, b) in enumerate(pairs):
+            if not ok[i]:
+                out.append(None)
+                continue
+            Gi = G[i]
+            ix = Intersection(np.array([px[i], py[i]]), float(r1[i]), float(r2[i]), wrap(float(th2[i] - th1[i])),
+                              Gi[:, 1:3], Gi[:, 0], Gi[:, 4:6], Gi[:, 3])
+            out.append(PairEstimate(a, b, ix, idx[i], Gi, noise[i], cov[i], cov_relative[i], float(sigma_alpha[i])))
+        return out
 
     def _admissible_stored_pairs(self, filt, cand: Candidate) -> list[PairEstimate]:
-        pairs = (self._pair(filt, a, b) for a, b in itertools.combinations(cand.stored, 2))
+        pairs = self._pairs(filt, list(itertools.combinations(cand.stored, 2)))
         return [p for p in pairs if p is not None and self.admissible(p)]
 
     def _decide_now(self, filt, cand: Candidate, why: str) -> list[MeasurementStatus]:
