@@ -1,0 +1,191 @@
+"""The fast paths of issue 9 against their plain definitions: the symmetric rank-m downdate, the
+state's transactions (rollback is exact, with no copy of P), removing several blocks at once,
+the pairs of sightings scored together, and pending() deciding again only on a change."""
+import copy
+import itertools
+
+import numpy as np
+import pytest
+
+from service.estimator import state as state_mod
+from service.estimator.filter import EkfSlam, FilterConfig
+from service.estimator.initializers import make_initializer
+from service.estimator.state import State, StateError, symmetric_downdate
+from service.estimator.triangulation import intersect
+from service.estimator.vehicle import N_VEHICLE, POSE
+from service.samples import BearingFrame, ImuSample
+
+
+def random_state(n_blocks=12, size=2, seed=0, max_dim=200):
+    rng = np.random.default_rng(seed)
+    st = State(max_dim, rng.standard_normal(N_VEHICLE), np.eye(N_VEHICLE) * 0.1)
+    for i in range(n_blocks):
+        st.augment(("b", i), rng.standard_normal(size), list(POSE), rng.standard_normal((size, 3)),
+                   np.eye(size) * (0.5 + i))
+    return st
+
+
+@pytest.mark.parametrize("n", [7, 128, 300])
+@pytest.mark.parametrize("in_place", [True, False])
+def test_symmetric_downdate_is_the_rank_m_update_and_exactly_symmetric(n, in_place):
+    rng = np.random.default_rng(n)
+    A = rng.standard_normal((n, n))
+    P = A @ A.T + n * np.eye(n)
+    W = rng.standard_normal((n, 9))
+    expected = P - W @ W.T
+    src = P.copy()
+    dst = src if in_place else np.full((n, n), np.nan)
+    symmetric_downdate(src, W, dst)
+    np.testing.assert_allclose(dst, expected, rtol=0, atol=1e-12 * np.abs(P).max())
+    assert np.array_equal(dst, dst.T)
+
+
+def test_a_rollback_restores_every_bit_after_flush_update_augment_and_removal():
+    st = random_state()
+    F = np.eye(N_VEHICLE)
+    F[3, 1] = 0.1
+    st.propagate_vehicle(st.x[:N_VEHICLE] + 0.1, F, np.eye(N_VEHICLE) * 1e-3)  # a pending Phi
+    n, x, P_raw, phi = st.n, st.x.copy(), st._P[: st.n, : st.n].copy(), st._phi.copy()
+    blocks = {k: (b.offset, b.size) for k, b in st._blocks.items()}
+    rng = np.random.default_rng(1)
+    st.begin()
+    st.augment(("new", 0), [1.0, 2.0], [0, 3, 4], rng.standard_normal((2, 3)), np.eye(2))  # flushes Phi
+    st.apply_correction(rng.standard_normal(st.n) * 0.01, rng.standard_normal((st.n, 3)) * 0.01)
+    st.remove_many([("b", 2), ("b", 7), ("new", 0)])
+    st.apply_correction(rng.standard_normal(st.n) * 0.01, rng.standard_normal((st.n, 2)) * 0.01)
+    st.rollback()
+    assert st.n == n and {k: (b.offset, b.size) for k, b in st._blocks.items()} == blocks
+    np.testing.assert_array_equal(st.x, x)
+    np.testing.assert_array_equal(st._P[:n, :n], P_raw)
+    np.testing.assert_array_equal(st._phi, phi)
+
+
+def test_a_committed_transaction_is_the_same_as_no_transaction():
+    a, b = random_state(seed=4), random_state(seed=4)
+    rng = np.random.default_rng(2)
+    W, dx = rng.standard_normal((a.n, 4)) * 0.01, rng.standard_normal(a.n) * 0.01
+    a.begin()
+    a.apply_correction(dx, W)
+    a.remove_many([("b", 3)])
+    a.commit()
+    b.apply_correction(dx, W)
+    b.remove_many([("b", 3)])
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.P, b.P)
+    # The second buffer is reused: a later transaction still rolls back exactly.
+    P = a.P.copy()
+    a.begin()
+    a.apply_correction(dx[: a.n], W[: a.n])
+    a.rollback()
+    np.testing.assert_array_equal(a.P, P)
+    with pytest.raises(StateError):
+        a.rollback()
+
+
+def test_removing_several_blocks_at_once_equals_removing_them_one_by_one():
+    for keys in ([("b", 0), ("b", 5), ("b", 11)], [("b", 11)], [("b", 3), ("b", 4)]):
+        for txn in (False, True):
+            a, b = random_state(seed=7), random_state(seed=7)
+            if txn:
+                a.begin()  # out of place, into the second buffer
+            a.remove_many(keys)
+            for k in keys:
+                b.remove(k)
+            np.testing.assert_array_equal(a.x, b.x)
+            np.testing.assert_array_equal(a.P, b.P)
+            assert {k: (v.offset, v.size) for k, v in a._blocks.items()} == {k: (v.offset, v.size) for k, v in b._blocks.items()}
+
+
+def driven_filter(name="constrained", seconds=6.0, **params):
+    """A filter whose candidates hold several clones: a vehicle on a circle seeing 5 unmapped points."""
+    filt = EkfSlam(FilterConfig(max_landmarks=50), make_initializer(name, **params), t0=0.0)
+    filt.state.x[:] = [np.pi / 2, 0.0, 1.0, 5.0, 0.0]
+    pts = {100 + i: np.array(p) for i, p in enumerate([(0, 0), (20, 5), (-15, 10), (3, -25), (30, 30)])}
+    w = 0.2
+    for k in range(1, int(seconds * 200) + 1):
+        t = k / 200
+        filt.predict(ImuSample(t, w, 0.0, 0.2))
+        if k % 10 == 0:
+            phi = w * t
+            x, y, psi = 5 * np.cos(phi), 5 * np.sin(phi), phi + np.pi / 2
+            obs = tuple((i, float(np.arctan2(p[1] - y, p[0] - x) - psi)) for i, p in pts.items())
+            obs = tuple((i, (z + np.pi) % (2 * np.pi) - np.pi) for i, z in obs)
+            filt.update(BearingFrame(t, 0.0, obs))
+    return filt
+
+
+def test_pairs_scored_together_equal_the_per_pair_definition():
+    filt = driven_filter(seconds=1.5)
+    init = filt.initializer
+    cands = [c for c in init.candidates.values() if len(c.stored) >= 3]
+    assert cands
+    x = filt.state.x
+    for cand in cands:
+        pairs = list(itertools.combinations(cand.stored, 2))
+        for (a, b), p in zip(pairs, init._pairs(filt, pairs)):
+            ia, ib = init._pose_idx(filt, a), init._pose_idx(filt, b)
+            ix = intersect(x[list(ia[1:])], x[ia[0]] + a.pan + a.z, x[list(ib[1:])], x[ib[0]] + b.pan + b.z)
+            G = np.column_stack([ix.L_th1, ix.L_p1, ix.L_th2, ix.L_p2])
+            P6 = filt.state.sub_cov(np.array(ia + ib))
+            noise = a.sigma**2 * np.outer(ix.L_th1, ix.L_th1) + b.sigma**2 * np.outer(ix.L_th2, ix.L_th2)
+            np.testing.assert_allclose(p.ix.point, ix.point, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose([p.ix.r1, p.ix.r2, p.ix.parallax], [ix.r1, ix.r2, ix.parallax], rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(p.G_x, G, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(p.cov, G @ P6 @ G.T + noise, rtol=1e-10, atol=1e-14)
+
+
+def test_pending_decides_again_only_for_a_changed_candidate():
+    # Never initialized by quality, and the forced bound loose: every candidate has a best pair.
+    filt = driven_filter(seconds=1.5, rel_sigma_max=1e-9, rel_sigma_max_forced=10.0, max_sightings=40)
+    init = filt.initializer
+    fresh = copy.deepcopy(init)
+    fresh._pending_choice = {}
+    first = init.pending(filt)
+    calls = []
+    real = init._pairs
+
+    def counting(f, pairs):
+        calls.append(len(pairs))
+        return real(f, pairs)
+
+    init._pairs = counting
+    again = init.pending(filt)
+    assert calls and all(c <= 1 for c in calls)  # one pair per candidate, not every stored pair
+    reference = fresh.pending(filt)
+    assert sum(p.point is not None for p in first) >= 2
+    for a, b, c in zip(first, again, reference):
+        assert a.source_id == b.source_id == c.source_id
+        for u, v in ((a, b), (b, c)):
+            assert (u.point is None) == (v.point is None)
+            if u.point is not None:
+                np.testing.assert_array_equal(u.point, v.point)
+                np.testing.assert_array_equal(u.cov, v.cov)
+
+
+def test_the_initializer_copy_is_independent():
+    filt = driven_filter(seconds=1.0)
+    init = filt.initializer
+    dup = copy.deepcopy(init)
+    lid, cand = next(iter(init.candidates.items()))
+    dup.candidates[lid].stored[0].t += 100.0
+    dup.candidates[lid].stored.pop()
+    dup.counters["x"] += 1
+    assert init.candidates[lid].stored[0].t != dup.candidates[lid].stored[0].t
+    assert len(init.candidates[lid].stored) == len(dup.candidates[lid].stored) + 1
+    assert "x" not in init.counters and dup.params is init.params
+
+
+def test_block_size_does_not_change_the_update():
+    st = random_state(n_blocks=90, seed=9, max_dim=400)
+    rng = np.random.default_rng(3)
+    W = rng.standard_normal((st.n, 5))
+    out = []
+    for block in (16, 128):
+        old, state_mod.UPDATE_BLOCK = state_mod.UPDATE_BLOCK, block
+        try:
+            P = st.P.copy()
+            symmetric_downdate(P, W, P)
+        finally:
+            state_mod.UPDATE_BLOCK = old
+        out.append(P)
+    np.testing.assert_allclose(out[0], out[1], rtol=0, atol=1e-12 * np.abs(out[0]).max())
