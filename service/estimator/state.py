@@ -30,6 +30,22 @@ class StateError(RuntimeError):
     """A request the state cannot honour (full, unknown block, unhealthy covariance)."""
 
 
+def reserved_zeros(rows: int, cols: int) -> np.ndarray:
+    """Zeroed storage whose memory becomes resident only where it is written. numpy asks for
+    transparent huge pages on large arrays: the live block's rows, strided by the reserved
+    size, would then touch every 2 MB page of the buffer (the whole reservation resident at a
+    tenth of the map). Anonymous memory without huge pages keeps it to the live block."""
+    try:
+        import mmap  # anonymous memory, no file
+
+        mm = mmap.mmap(-1, max(8 * rows * cols, 8), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+        if hasattr(mmap, "MADV_NOHUGEPAGE"):
+            mm.madvise(mmap.MADV_NOHUGEPAGE)
+        return np.frombuffer(mm, dtype=float, count=rows * cols).reshape(rows, cols)
+    except (ImportError, OSError, ValueError, AttributeError):
+        return np.zeros((rows, cols))
+
+
 #: Rows per block of the symmetric update: a block's strip of P and of W stay in cache.
 UPDATE_BLOCK = 128
 
@@ -81,7 +97,7 @@ class State:
             raise ValueError(f"max_dim must be at least {N_VEHICLE}")
         self.max_dim = int(max_dim)
         self._x = np.zeros(self.max_dim)
-        self._P = np.zeros((self.max_dim, self.max_dim))
+        self._P = reserved_zeros(self.max_dim, self.max_dim)
         self._spare: np.ndarray | None = None  # the second buffer (allocated on first use)
         self._txn: _Transaction | None = None
         self._x[:N_VEHICLE] = x0
@@ -315,7 +331,7 @@ class State:
         if txn is None or txn.moved:
             return self._P, self._P
         if self._spare is None:
-            self._spare = np.zeros_like(self._P)  # calloc: pages are touched as the map grows
+            self._spare = reserved_zeros(*self._P.shape)
         src, self._P, self._spare = self._P, self._spare, None
         txn.moved = True
         # The vehicle rows may have been journalled and changed in place in the old buffer:
