@@ -83,24 +83,26 @@ def run_kernels(sizes, base_reps: int, fp_reps: int, show: bool) -> tuple[list, 
     return rows, profile
 
 
-def profile_frames(r: dict, top: int = 10) -> dict:
-    """Where a frame's time goes at the largest size (cProfile, own time per function)."""
+def profile_frames(r: dict, top: int = 10, calls: int = 5) -> dict:
+    """Where a frame's time goes at the largest size (cProfile over ``calls`` calls on the same
+    restored state, own time per function and call)."""
     scene, snap = r["scene"], r["snap"]
     filt = scene.filt
     out = {}
     for name, fr in (("frame", r["frame_obj"]), ("frame_initializing", r["init_frame_obj"])):
-        filt.restore(snap)
         prof = cProfile.Profile()
-        prof.enable()
-        filt.update(fr)
-        prof.disable()
+        for _ in range(calls):
+            filt.restore(snap)
+            prof.enable()
+            filt.update(fr)
+            prof.disable()
         s = io.StringIO()
         st = pstats.Stats(prof, stream=s)
-        total = sum(v[2] for v in st.stats.values())
+        total = sum(v[2] for v in st.stats.values()) / calls
         rows = sorted(((v[2], v[3], k) for k, v in st.stats.items()), reverse=True)[:top]
-        out[name] = {"total_ms": total * 1e3, "top": [
-            {"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "own_ms": round(t * 1e3, 3), "cum_ms": round(c * 1e3, 3)}
-            for t, c, k in rows]}
+        out[name] = {"total_ms": total * 1e3, "calls": calls, "top": [
+            {"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "own_ms": round(t * 1e3 / calls, 3),
+             "cum_ms": round(c * 1e3 / calls, 3)} for t, c, k in rows]}
     filt.restore(snap)
     return out
 
@@ -242,13 +244,15 @@ def targets(res: dict) -> list[tuple[str, str, bool | None]]:
     k = {r["landmarks"]: r for r in res.get("kernels") or []}
     for n in (500, 1000):
         if n in k:
-            v = k[n]["ratios"]["frame_over_rank10"]
-            out.append((f"frame of 10 bearings within 1.5x the rank-10 floor at {n}", f"{v:.2f}x", v <= 1.5))
+            v, vm = k[n]["ratios"]["frame_over_rank10"], k[n]["ratios"].get("frame_over_rank10_min")
+            out.append((f"frame of 10 bearings within 1.5x the rank-10 floor at {n}",
+                        f"{v:.2f}x (minima: {fmt(vm)}x)", v <= 1.5))
     if k:
         worst = max(k.values(), key=lambda r: r["ratios"]["initializing_over_frame"])
         v = worst["ratios"]["initializing_over_frame"]
+        per = ", ".join(f"{r['landmarks']}: {r['ratios']['initializing_over_frame']:.2f}" for r in k.values())
         out.append(("initializing frame within 2x an ordinary frame at every size",
-                    f"worst {v:.2f}x at {worst['landmarks']}", v <= 2.0))
+                    f"worst {v:.2f}x at {worst['landmarks']} ({per})", v <= 2.0))
     for n, want in ((500, 50), (1000, 100)):
         if n in k:
             v = k[n]["ratios"]["filterpy_over_step"]
@@ -265,6 +269,12 @@ def targets(res: dict) -> list[tuple[str, str, bool | None]]:
     if lat:
         v = lat["latency_ms"]["p99"]
         out.append((f"latency p99 under 5 ms at {lat['landmarks']} landmarks", f"{fmt(v)} ms", v is not None and v < 5.0))
+    if s:
+        worst = max(s.values(), key=lambda r: r["state_interval_ms"]["over_20ms"])
+        v = worst["state_interval_ms"]
+        out.append(("no state publication delayed past two loop periods (an interval > 20 ms between received states)",
+                    f"worst: {v['over_20ms']} of {v['count']} intervals at {worst['landmarks']} (max {fmt(v['max'])} ms)",
+                    v["over_20ms"] == 0))
     if 1000 in s:
         v = s[1000]["rss_mb"]["max"]
         out.append(("resident memory under 200 MB at 1000", f"{v:.0f} MB", v < 200))
@@ -296,7 +306,7 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
               "predict then the frame, as filterpy is timed; filterpy's `ExtendedKalmanFilter` gets the same vehicle and "
               "bearing models written as its user writes them (dense F, Q, H). Medians in ms (minimum in brackets).", "",
               "| landmarks | state | IMU predict | frame of 10 | initializing (clones; max) | copy of P | rank-10 numpy | "
-              "frame / rank-10 | frame / copy | init / frame | filterpy step | filterpy / step |",
+              "frame / rank-10 (minima) | frame / copy | init / frame (minima) | filterpy step | filterpy / step |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in k:
             q = r["ratios"]
@@ -304,8 +314,9 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
                 f"| {r['landmarks']} | {r['state_dim']} | {fmt(r['predict']['median_ms'] * 1e3)} us | "
                 f"{fmt(r['frame']['median_ms'])} ({fmt(r['frame']['min_ms'])}) | "
                 f"{fmt(r['frame_initializing']['median_ms'])} ({r['clones_of_candidate']}; {fmt(r['frame_initializing']['max_ms'])}) | "
-                f"{fmt(r['copy']['median_ms'])} | {fmt(r['rank10']['median_ms'])} | {q['frame_over_rank10']:.2f} | "
-                f"{q['frame_over_copy']:.2f} | {q['initializing_over_frame']:.2f} | {fmt(r['filterpy_step']['median_ms'])} | "
+                f"{fmt(r['copy']['median_ms'])} | {fmt(r['rank10']['median_ms'])} | {q['frame_over_rank10']:.2f} "
+                f"({q['frame_over_rank10_min']:.2f}) | {q['frame_over_copy']:.2f} | {q['initializing_over_frame']:.2f} "
+                f"({q['initializing_over_frame_min']:.2f}) | {fmt(r['filterpy_step']['median_ms'])} | "
                 f"{q['filterpy_over_step']:.0f}x |")
         eq = res.get("equivalence")
         if eq:
@@ -321,7 +332,8 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
     if prof:
         L += [f"### Where a frame's time goes at {k[-1]['landmarks']} landmarks (cProfile, own time)", ""]
         for name, p in prof.items():
-            L += [f"{name}: {p['total_ms']:.1f} ms in total under the profiler", "", "| function | own ms | cumulative ms |", "|---|---|---|"]
+            L += [f"{name}: {p['total_ms']:.1f} ms a call under the profiler (mean of {p['calls']} calls)", "",
+                  "| function | own ms | cumulative ms |", "|---|---|---|"]
             L += [f"| `{t['function']}` | {t['own_ms']} | {t['cum_ms']} |" for t in p["top"]]
             L.append("")
     s = res.get("service") or []
@@ -331,13 +343,13 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
               f"10 mapped bearings, in real time; {s[0]['window_s']:.0f} s measured after a warm-up. Deadline misses are the "
               "loop's own count (a tick started more than one period late); the state interval is the time between "
               "states as received by the subscriber (tick jitter plus transport).", "",
-              "| landmarks | ticks | deadline misses | max tick ms | CPU share | RSS MB (max) | state interval p50 / p99 / max ms |",
-              "|---|---|---|---|---|---|---|"]
+              "| landmarks | ticks | deadline misses | max tick ms | CPU share | RSS MB (max) | tick jitter: state interval p50 / p99 / max ms | intervals > 20 ms |",
+              "|---|---|---|---|---|---|---|---|"]
         for r in s:
             si = r["state_interval_ms"]
             L.append(f"| {r['landmarks']} | {r['ticks']} | {r['deadline_misses']} ({fmt(100 * (r['miss_rate'] or 0))}%) | "
                      f"{fmt(r['max_tick_ms'])} | {100 * r['cpu_share']:.1f}% | {r['rss_mb']['max']:.0f} | "
-                     f"{fmt(si['median'])} / {fmt(si['p99'])} / {fmt(si['max'])} |")
+                     f"{fmt(si['median'])} / {fmt(si['p99'])} / {fmt(si['max'])} | {si['over_20ms']} of {si['count']} |")
         ok = [r["landmarks"] for r in s if r["miss_rate"] is not None and r["miss_rate"] < 1e-3]
         L += ["", f"Largest map tested at which the loop kept 100 Hz with under 0.1% deadline misses: "
               f"{max(ok) if ok else 'none of those tested'} (sizes tested: {', '.join(str(r['landmarks']) for r in s)})."]
@@ -400,6 +412,7 @@ def main(argv=None) -> int:
     ap.add_argument("--notes", default=str(ROOT / "bench" / "benchmarks-notes.md"),
                     help="hand-written analysis appended to the report (if the file exists)")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--render", metavar="JSON", help="only render the report (markdown, figures) from a results file")
     ap.add_argument("--quick", action="store_true", help="smoke sizes (the test suite's run)")
     args = ap.parse_args(argv)
     if args.quick:
@@ -407,6 +420,15 @@ def main(argv=None) -> int:
         args.service_sizes, args.service_seconds, args.latency_landmarks = "20", 2.0, 20
         args.long_seconds, args.accuracy_seeds, args.accuracy_scenarios = 0.0, "0", "webmap"
         args.accuracy_initializers = args.accuracy_initializers or "constrained"
+    if args.render:
+        res = json.loads(Path(args.render).read_text())
+        notes = Path(args.notes)
+        if notes.exists():
+            res["notes"] = notes.read_text().strip()
+        made = figures(res, Path(args.figures))
+        Path(args.md).write_text(markdown(res, made, res["command"]) + "\n")
+        print(f"rendered {args.md} from {args.render}")
+        return 0
     show = not args.no_progress
     skip = set(filter(None, args.skip.split(",")))
     sizes = [int(v) for v in args.sizes.split(",")]

@@ -98,6 +98,9 @@ def filter_kernels(n: int, reps: int, seed: int = 0, progress=None) -> dict:
         "frame_over_rank10": float(np.median(per_round["frame"] / per_round["rank10"])),
         "frame_over_copy": float(np.median(per_round["frame"] / per_round["copy"])),
         "initializing_over_frame": float(np.median(per_round["frame_initializing"] / per_round["frame"])),
+        # Ratios of the minima: the least disturbed call of each (the machine is shared).
+        "frame_over_rank10_min": float(per_round["frame"].min() / per_round["rank10"].min()),
+        "initializing_over_frame_min": float(per_round["frame_initializing"].min() / per_round["frame"].min()),
     }
     out = {"landmarks": n, "state_dim": filt.state.n, "clones_of_candidate": clones, "predict": stats(predict),
            "ratios": ratios, "scene": scene, "snap": snap, "frame_obj": frame, "init_frame_obj": init_frame}
