@@ -217,11 +217,15 @@ def main(argv: list[str] | None = None) -> int:
 
         cfg = _load_config(args)
         cfg, resume = _resume(cfg, args.resume)
+        # Handed over, not kept: the read checkpoint holds a copy of the covariance.
+        handover = [resume]
+        del resume
 
         async def serve():
             stop = asyncio.Event()
             install_signal_handlers(stop)
-            await Service(cfg, record_path=args.record, resume=resume).run(stop)
+            service = Service(cfg, record_path=args.record, resume=handover.pop())
+            await service.run(stop)
 
         try:
             asyncio.run(serve())
