@@ -147,7 +147,7 @@ def make_filterpy(filt):
         def predict_x(self, u=0):
             self.x[:N_VEHICLE, 0] = self._next
 
-    density = filt.propagator.imu_density
+    density = filt.motion.imu_density
     ekf = VehicleEKF(dim_x=n, dim_z=1)
     ekf.x = filt.state.x.copy().reshape(n, 1)
     ekf.P = filt.state.P.copy()
