@@ -154,7 +154,8 @@ class Engine:
         t_good = self._good[0]
         if filt.t is not None and (t_good is None or filt.t - t_good >= self.snapshot_interval or filt.t < t_good):
             if filt.state.is_healthy() and self._reloc_sigma is None:
-                self._good = (filt.t, filt.snapshot())
+                # Overwrites the old copy: never two copies of the covariance at once.
+                self._good = (filt.t, filt.snapshot(reuse=self._good[1]))
                 self._sigma_good = self._position_sigma()
 
     def _relocalized_bound(self, sigma_before: float) -> float:

@@ -173,10 +173,10 @@ class EkfSlam:
         self.counters["frames"] += 1
         return result
 
-    def _save(self, with_state: bool = True):
+    def _save(self, with_state: bool = True, reuse=None):
         """What an update changes; the state itself only if ``with_state`` (a frame uses the
         state's own transaction instead of a copy of the covariance)."""
-        return (self.state.snapshot() if with_state else None, copy.deepcopy(self.initializer),
+        return (self.state.snapshot(reuse) if with_state else None, copy.deepcopy(self.initializer),
                 dict(self.landmarks), len(self.init_log),
                 None if self._prior_xv is None else self._prior_xv.copy(), Counter(self.counters))
 
@@ -190,9 +190,10 @@ class EkfSlam:
         self._prior_xv = prior
         self.counters = counters
 
-    def snapshot(self):
-        """Everything an update changes, to go back to with ``restore`` (a known-good point)."""
-        return (self.t, self._save())
+    def snapshot(self, reuse=None):
+        """Everything an update changes, to go back to with ``restore`` (a known-good point).
+        ``reuse``: an older snapshot whose storage is overwritten (it is invalid afterwards)."""
+        return (self.t, self._save(reuse=None if reuse is None else reuse[1][0]))
 
     def restore(self, snap) -> None:
         self.t, saved = snap[0], snap[1]

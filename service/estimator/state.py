@@ -338,16 +338,24 @@ class State:
         # that is the source, and its journal restores it on a rollback.
         return src, self._P
 
-    def snapshot(self) -> "StateSnapshot":
-        """A copy of the live state (a known-good point to ``restore``, whatever happens since)."""
+    def snapshot(self, reuse: "StateSnapshot | None" = None) -> "StateSnapshot":
+        """A copy of the live state (a known-good point to ``restore``, whatever happens since).
+        ``reuse``: an older snapshot whose storage is overwritten (it is invalid afterwards), so
+        that a periodic copy never holds two copies of P while it is replaced."""
         n = self.n
+        buf = None if reuse is None else reuse.buffer
+        if buf is None or buf.size < n * n:
+            buf = np.empty((n + 64) ** 2)  # room for the map to grow between copies
+        P = buf[: n * n].reshape(n, n)
+        np.copyto(P, self._P[:n, :n])
         return StateSnapshot(
             n,
             self._x[:n].copy(),
-            self._P[:n, :n].copy(),
+            P,
             dict(self._blocks),  # blocks are replaced, never changed in place
             dict(self._first),  # first estimates are replaced, never changed in place
             None if self._phi is None else self._phi.copy(),
+            buf,
         )
 
     def restore(self, snap: "StateSnapshot") -> None:
@@ -410,3 +418,4 @@ class StateSnapshot:
     blocks: dict
     first: dict
     phi: np.ndarray | None
+    buffer: np.ndarray | None = None  # the storage P is a view of (for reuse)

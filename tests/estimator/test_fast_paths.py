@@ -189,3 +189,18 @@ def test_block_size_does_not_change_the_update():
             state_mod.UPDATE_BLOCK = old
         out.append(P)
     np.testing.assert_allclose(out[0], out[1], rtol=0, atol=1e-12 * np.abs(out[0]).max())
+
+
+def test_a_snapshot_reuses_the_storage_of_the_one_it_replaces():
+    st = random_state(seed=5)
+    old = st.snapshot()
+    st.apply_correction(np.zeros(st.n), np.random.default_rng(0).standard_normal((st.n, 2)) * 0.01)
+    x, P = st.x.copy(), st.P.copy()
+    new = st.snapshot(reuse=old)
+    assert new.buffer is old.buffer and np.shares_memory(new.P, old.buffer)
+    st.remove_many([("b", 0)])
+    st.restore(new)
+    np.testing.assert_array_equal(st.x, x)
+    np.testing.assert_array_equal(st.P, P)
+    big = random_state(n_blocks=60, seed=5)
+    assert big.snapshot(reuse=new).buffer is not new.buffer  # too small: new storage
