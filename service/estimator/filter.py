@@ -85,6 +85,7 @@ class FilterConfig:
 class FrameResult:
     t: float
     statuses: list[MeasurementStatus] = field(default_factory=list)
+    sample: Any = None  # the measurement fused (a camera frame: its pan and bearings are drawn)
 
 
 class EkfSlam:
@@ -157,7 +158,7 @@ class EkfSlam:
         try:
             if self.fej and self._prior_xv is None:
                 self._prior_xv = self.state.x[:N_VEHICLE].copy()
-            result = FrameResult(sample.t, model.update(self, sample))
+            result = FrameResult(sample.t, model.update(self, sample), sample)
             self.state.check_health()
         except NUMERICAL_ERRORS as e:
             self.state.rollback()
