@@ -236,8 +236,7 @@ class DelayedInitializer(Initializer):
                     ij = hit[1]
                     if ij is not None:
                         pair = self._pair(filt, cand.stored[ij[0]], cand.stored[ij[1]])
-                        ok = pair is not None and self.admissible(pair)
-                        best = self.choose([pair] if ok else [], forced=True)
+                        best = self.choose([pair] if pair is not None and self.admissible(pair) else [], forced=True)
                 else:
                     best = self.choose(self._admissible_stored_pairs(filt, cand), forced=True)
                     ij = None if best is None else (_index(cand.stored, best.a), _index(cand.stored, best.b))
