@@ -26,5 +26,5 @@ class BearingUpdate:
             rows.append(filt.bearing_row(lid, "landmark", z, frame.pan, R, None, key))
         statuses = filt.fuse(rows)
         if unmapped:
-            statuses += filt.initializer.process(filt, frame.t, frame.pan, sigma, unmapped)
+            statuses += filt.initializer.process(filt.port, frame.t, frame.pan, sigma, unmapped)
         return statuses

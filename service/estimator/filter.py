@@ -23,6 +23,7 @@ from .initializers.base import InitRecord, Initializer, Pending
 from .measurement import MotionModel, UpdateModel
 from .propagator import ImuMotion
 from .state import State, StateError
+from .state_helper import InitializerPort
 from .updater import MeasurementStatus, Row, fuse
 from .vehicle import N_VEHICLE, POSE
 
@@ -101,6 +102,7 @@ class EkfSlam:
         self.updates: dict[type, UpdateModel] = {
             m.sample_type: m for m in (updates if updates is not None else [BearingUpdate()])}
         self.initializer = initializer
+        self.port = InitializerPort(self)  # all the initializer sees of the filter
         self.t = None if t0 is None else float(t0)
         self.landmarks: dict[int, tuple] = {}  # source id -> state key
         self.init_log: list[InitRecord] = []
@@ -275,7 +277,7 @@ class EkfSlam:
         }
 
     def pending(self) -> list[Pending]:
-        return self.initializer.pending(self)
+        return self.initializer.pending(self.port)
 
     @property
     def vehicle(self) -> np.ndarray:

@@ -122,8 +122,8 @@ def test_pairs_scored_together_equal_the_per_pair_definition():
     x = filt.state.x
     for cand in cands:
         pairs = list(itertools.combinations(cand.stored, 2))
-        for (a, b), p in zip(pairs, init._pairs(filt, pairs)):
-            ia, ib = init._pose_idx(filt, a), init._pose_idx(filt, b)
+        for (a, b), p in zip(pairs, init._pairs(filt.port, pairs)):
+            ia, ib = init._pose_idx(filt.port, a), init._pose_idx(filt.port, b)
             ix = intersect(x[list(ia[1:])], x[ia[0]] + a.pan + a.z, x[list(ib[1:])], x[ib[0]] + b.pan + b.z)
             G = np.column_stack([ix.L_th1, ix.L_p1, ix.L_th2, ix.L_p2])
             P6 = filt.state.sub_cov(np.array(ia + ib))
@@ -140,7 +140,7 @@ def test_pending_decides_again_only_for_a_changed_candidate():
     init = filt.initializer
     fresh = copy.deepcopy(init)
     fresh._pending_choice = {}
-    first = init.pending(filt)
+    first = init.pending(filt.port)
     calls = []
     real = init._pairs
 
@@ -149,9 +149,9 @@ def test_pending_decides_again_only_for_a_changed_candidate():
         return real(f, pairs)
 
     init._pairs = counting
-    again = init.pending(filt)
+    again = init.pending(filt.port)
     assert calls and all(c <= 1 for c in calls)  # one pair per candidate, not every stored pair
-    reference = fresh.pending(filt)
+    reference = fresh.pending(filt.port)
     assert sum(p.point is not None for p in first) >= 2
     for a, b, c in zip(first, again, reference):
         assert a.source_id == b.source_id == c.source_id

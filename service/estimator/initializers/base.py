@@ -1,20 +1,22 @@
 """The one small interface every landmark initializer implements.
 
 The filter fuses the bearings of mapped landmarks itself and hands the rest of a frame to its
-initializer, which may add clones, features or landmarks to the state through the filter.
+initializer. The initializer never sees the filter or its state: it works through a
+``FilterPort``, which gives it values to read and a few named changes (clone the pose, add or
+drop a block, fuse rows, put a landmark on the map), all made in one place
+(``service/estimator/state_helper.py``), as OpenVINS' ``FeatureInitializer`` leaves the state to
+its ``StateHelper``.
 """
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections import Counter
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Hashable, Protocol, Sequence
 
 import numpy as np
 
-if TYPE_CHECKING:  # pragma: no cover
-    from ..filter import EkfSlam
-    from ..updater import MeasurementStatus
+from ..updater import MeasurementStatus, Row
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,6 +46,59 @@ class InitRecord:
     trigger: str  # what decided it: "quality", "threshold", "lost", "max_wait", "linearity"
 
 
+class FilterPort(Protocol):
+    """An initializer's view of the filter. Reads return values (``x`` is read-only); the
+    state changes only through the methods below the line."""
+
+    @property
+    def t(self) -> float: ...
+
+    @property
+    def x(self) -> np.ndarray:
+        """The state mean, read-only."""
+        ...
+
+    @property
+    def max_clones(self) -> int: ...
+
+    def map_full(self, extra: int = 0) -> bool:
+        """The map (plus ``extra`` landmarks to come) has no room for another landmark."""
+        ...
+
+    def offset(self, key: Hashable) -> int: ...
+
+    def indices(self, key: Hashable) -> np.ndarray: ...
+
+    def mean(self, key: Hashable) -> np.ndarray: ...
+
+    def cov(self, key: Hashable) -> np.ndarray: ...
+
+    def sub_cov(self, idx) -> np.ndarray: ...
+
+    def sub_covs(self, idx) -> np.ndarray: ...
+
+    # --- the changes -------------------------------------------------------------------------
+    def clone_pose(self, key: Hashable) -> None:
+        """Append a copy of the vehicle's current pose (a stochastic clone) as ``key``."""
+        ...
+
+    def add_block(self, key: Hashable, mean, idx, G_x, noise=None) -> None:
+        """Append ``key = g(x[idx], w)``, linearized as ``G_x`` plus ``noise``."""
+        ...
+
+    def remove(self, keys: Sequence[Hashable]) -> None:
+        """Marginalize blocks out."""
+        ...
+
+    def bearing_row(self, source_id, kind: str, z: float, pan: float, R: float, clone_key, lm_key) -> Row: ...
+
+    def fuse(self, rows: list[Row]) -> list[MeasurementStatus]: ...
+
+    def map_landmark(self, source_id: int, key: Hashable, record: "InitRecord") -> None:
+        """Block ``key`` is now the map landmark ``source_id``."""
+        ...
+
+
 def require_positive_fields(params) -> None:
     """Every field of a parameters dataclass must be a finite number > 0."""
     from dataclasses import fields
@@ -63,12 +118,12 @@ class Initializer(ABC):
 
     @abstractmethod
     def process(
-        self, filt: "EkfSlam", t: float, pan: float, sigma: float, unmapped: list[tuple[int, float]]
-    ) -> list["MeasurementStatus"]:
-        """Handle the frame's bearings of ids not (yet) in the map; ``filt.t == t``."""
+        self, port: FilterPort, t: float, pan: float, sigma: float, unmapped: list[tuple[int, float]]
+    ) -> list[MeasurementStatus]:
+        """Handle the frame's bearings of ids not (yet) in the map; ``port.t == t``."""
 
     @abstractmethod
-    def pending(self, filt: "EkfSlam") -> list[Pending]:
+    def pending(self, port: FilterPort) -> list[Pending]:
         """The landmarks still being initialized."""
 
     def owns(self, source_id: int) -> bool:

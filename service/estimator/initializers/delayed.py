@@ -178,19 +178,19 @@ class DelayedInitializer(Initializer):
     def owns(self, source_id: int) -> bool:
         return source_id in self.candidates
 
-    def process(self, filt, t, pan, sigma, unmapped):
+    def process(self, port, t, pan, sigma, unmapped):
         statuses: list[MeasurementStatus] = []
         if self.max_clones is None:
-            self.max_clones = filt.config.max_clones
+            self.max_clones = port.max_clones
         for lid, z in unmapped:
             current = Sighting(t, z, pan, sigma, None)
             cand = self.candidates.get(lid)
             if cand is None:
-                statuses.append(self._start(filt, lid, current))
+                statuses.append(self._start(port, lid, current))
                 continue
             cand.last_t = t
             cand.seen += 1
-            pairs = [p for p in self._pairs(filt, [(s, current) for s in cand.stored]) if p is not None]
+            pairs = [p for p in self._pairs(port, [(s, current) for s in cand.stored]) if p is not None]
             admissible = [p for p in pairs if self.admissible(p)]
             choice = self.choose(admissible, forced=False)
             trigger = self.trigger
@@ -198,17 +198,17 @@ class DelayedInitializer(Initializer):
                 # The buffer is full: decide now, or make room by thinning it.
                 choice, trigger = self.choose(admissible, forced=True), "buffer_full"
                 if choice is None:
-                    self._thin(filt, cand)
+                    self._thin(port, cand)
             if choice is not None:
-                statuses += self._initialize(filt, cand, choice, current, trigger)
+                statuses += self._initialize(port, cand, choice, current, trigger)
             else:
-                self._maybe_store(filt, cand, current)
+                self._maybe_store(port, cand, current)
                 statuses.append(_status(t, lid, "candidate"))
         for cand in list(self.candidates.values()):
             lost = t - cand.last_t > self.params.lost_timeout
             old = t - cand.first_t > self.params.max_wait
             if lost or old:
-                statuses += self._decide_now(filt, cand, "lost" if lost else "max_wait")
+                statuses += self._decide_now(port, cand, "lost" if lost else "max_wait")
         return statuses
 
     def candidate_count(self) -> int:
@@ -221,7 +221,7 @@ class DelayedInitializer(Initializer):
             for s in cand.stored:
                 s.t += dt
 
-    def pending(self, filt) -> list[Pending]:
+    def pending(self, port) -> list[Pending]:
         """Each candidate's best stored pair, evaluated on the current state. Which pair is best
         is decided again only for a candidate whose stored sightings changed since the last
         call (O(its pairs)); the others cost one pair each (O(candidates), not O(pairs))."""
@@ -235,10 +235,10 @@ class DelayedInitializer(Initializer):
                 if hit is not None and hit[0] == key:
                     ij = hit[1]
                     if ij is not None:
-                        pair = self._pair(filt, cand.stored[ij[0]], cand.stored[ij[1]])
+                        pair = self._pair(port, cand.stored[ij[0]], cand.stored[ij[1]])
                         best = self.choose([pair] if pair is not None and self.admissible(pair) else [], forced=True)
                 else:
-                    best = self.choose(self._admissible_stored_pairs(filt, cand), forced=True)
+                    best = self.choose(self._admissible_stored_pairs(port, cand), forced=True)
                     ij = None if best is None else (_index(cand.stored, best.a), _index(cand.stored, best.b))
                 choices[cand.source_id] = (key, ij)
             out.append(
@@ -254,7 +254,7 @@ class DelayedInitializer(Initializer):
         return out
 
     # --- internals ---------------------------------------------------------------------------
-    def _make_room(self, filt, holding: int, asking: Candidate | None = None) -> bool:
+    def _make_room(self, port, holding: int, asking: Candidate | None = None) -> bool:
         """The clone budget is shared fairly: when it is full, the candidate that holds the
         most clones (more than ``holding + 1``, and more than two) gives up its least useful
         sighting. Without this, a few ids seen on parallel rays (a hostile or a distant
@@ -265,7 +265,7 @@ class DelayedInitializer(Initializer):
         others = [c for c in self.candidates.values() if c is not asking]
         greedy = max(others, key=lambda c: len(c.stored), default=None)
         if greedy is not None and len(greedy.stored) > max(2, holding + 1):
-            self._thin(filt, greedy)
+            self._thin(port, greedy)
             self.counters["budget_shared"] += 1
             return True
         # Then a hopeless candidate: seen many times, never an admissible pair (a ray that
@@ -273,27 +273,25 @@ class DelayedInitializer(Initializer):
         hopeless = sorted((c for c in others if c.seen >= self.params.hopeless_after),
                           key=lambda c: -c.seen)
         for cand in hopeless[:4]:
-            if not self._admissible_stored_pairs(filt, cand):
-                self._discard(filt, cand)
+            if not self._admissible_stored_pairs(port, cand):
+                self._discard(port, cand)
                 self.counters["evicted_hopeless"] += 1
                 return True
         return False
 
-    def _start(self, filt, lid, current: Sighting) -> MeasurementStatus:
-        if not self._make_room(filt, 0):
+    def _start(self, port, lid, current: Sighting) -> MeasurementStatus:
+        if not self._make_room(port, 0):
             self.counters["clone_budget_full"] += 1
             return _status(current.t, lid, "clone_budget_full")
         cand = Candidate(lid, current.t, current.t, seen=1)
-        self._store(filt, cand, current)
+        self._store(port, cand, current)
         self.candidates[lid] = cand
         self.counters["started"] += 1
         return _status(current.t, lid, "candidate")
 
-    def _store(self, filt, cand: Candidate, s: Sighting) -> None:
+    def _store(self, port, cand: Candidate, s: Sighting) -> None:
         key = ("clone", next(self._clone_ids))
-        filt.state.augment(
-            key, filt.state.x[list(POSE)], list(POSE), np.eye(3), first=filt.pose_first_estimate()
-        )
+        port.clone_pose(key)
         self._n_clones += 1
         s.clone = key
         cand.stored.append(s)
@@ -301,47 +299,46 @@ class DelayedInitializer(Initializer):
     def _full(self, cand: Candidate) -> bool:
         return self.stores_sightings and len(cand.stored) >= self.params.max_sightings
 
-    def _thin(self, filt, cand: Candidate) -> None:
+    def _thin(self, port, cand: Candidate) -> None:
         """Drop the stored sighting (never the first) whose ray is closest to its predecessor's:
         it adds the least parallax. Its bearing is lost, which is what the buffer bound costs."""
-        x = filt.state.x
-        rays = [_ray(x, self._pose_idx(filt, s), s) for s in cand.stored]
+        x = port.x
+        rays = [_ray(x, self._pose_idx(port, s), s) for s in cand.stored]
         gaps = [abs(wrap(rays[i] - rays[i - 1])) for i in range(1, len(rays))]
         victim = cand.stored.pop(1 + int(np.argmin(gaps)))
-        filt.state.remove(victim.clone)
+        port.remove([victim.clone])
         self._n_clones -= 1
         self.counters["thinned"] += 1
 
-    def _maybe_store(self, filt, cand: Candidate, current: Sighting) -> None:
+    def _maybe_store(self, port, cand: Candidate, current: Sighting) -> None:
         if not self.stores_sightings or self._full(cand):
             return
-        x = filt.state.x
+        x = port.x
         last = cand.stored[-1]
-        turned = wrap(_ray(x, POSE, current) - _ray(x, filt.state.block(last.clone).indices, last))
+        turned = wrap(_ray(x, POSE, current) - _ray(x, port.indices(last.clone), last))
         if abs(turned) >= self.params.min_store_parallax:
-            if not self._make_room(filt, len(cand.stored), asking=cand):
+            if not self._make_room(port, len(cand.stored), asking=cand):
                 self.counters["clone_budget_full"] += 1
                 return
-            self._store(filt, cand, current)
+            self._store(port, cand, current)
 
-    def _pose_idx(self, filt, s: Sighting):
+    def _pose_idx(self, port, s: Sighting):
         if s.clone is None:
             return POSE
-        o = filt.state.block(s.clone).offset
+        o = port.offset(s.clone)
         return (o, o + 1, o + 2)
 
-    def _pair(self, filt, a: Sighting, b: Sighting) -> PairEstimate | None:
-        return self._pairs(filt, [(a, b)])[0]
+    def _pair(self, port, a: Sighting, b: Sighting) -> PairEstimate | None:
+        return self._pairs(port, [(a, b)])[0]
 
-    def _pairs(self, filt, pairs: list[tuple[Sighting, Sighting]]) -> list[PairEstimate | None]:
+    def _pairs(self, port, pairs: list[tuple[Sighting, Sighting]]) -> list[PairEstimate | None]:
         """The candidate point of each pair of sightings and its first-order covariance, all
         pairs at once (the per-pair numpy calls on 2x6 matrices cost more than the arithmetic):
         ``triangulation.intersect`` and ``G_x P6 G_x^T + noise`` vectorized over the pairs."""
         if not pairs:
             return []
-        st = filt.state
-        idx = np.array([self._pose_idx(filt, a) + self._pose_idx(filt, b) for a, b in pairs], dtype=np.intp)
-        X = st.x[idx]  # (k, 6): [psi_a, x_a, y_a, psi_b, x_b, y_b]
+        idx = np.array([self._pose_idx(port, a) + self._pose_idx(port, b) for a, b in pairs], dtype=np.intp)
+        X = port.x[idx]  # (k, 6): [psi_a, x_a, y_a, psi_b, x_b, y_b]
         ab = np.array([(a.pan + a.z, b.pan + b.z, a.sigma, b.sigma) for a, b in pairs])
         th1, th2 = X[:, 0] + ab[:, 0], X[:, 3] + ab[:, 1]
         sn = np.sin(th2 - th1)
@@ -359,7 +356,7 @@ class DelayedInitializer(Initializer):
         G[:, 0, 3], G[:, 1, 3] = -r2 * c1 / sn, -r2 * s1 / sn  # L_th2 = -r2 u1 / s
         G[:, 0, 4], G[:, 0, 5] = c1 * s2 / sn, -c1 * c2 / sn  # L_p2 = -u1 n2^T / s
         G[:, 1, 4], G[:, 1, 5] = s1 * s2 / sn, -s1 * c2 / sn
-        P6 = st.sub_covs(idx)  # (k, 6, 6)
+        P6 = port.sub_covs(idx)  # (k, 6, 6)
         L_th1, L_th2 = G[:, :, 0], G[:, :, 3]
         va, vb = ab[:, 2] ** 2, ab[:, 3] ** 2
         noise = (va[:, None, None] * L_th1[:, :, None] * L_th1[:, None, :]
@@ -383,60 +380,60 @@ class DelayedInitializer(Initializer):
             out.append(PairEstimate(a, b, ix, idx[i], Gi, noise[i], cov[i], cov_relative[i], float(sigma_alpha[i])))
         return out
 
-    def _admissible_stored_pairs(self, filt, cand: Candidate) -> list[PairEstimate]:
-        pairs = self._pairs(filt, list(itertools.combinations(cand.stored, 2)))
+    def _admissible_stored_pairs(self, port, cand: Candidate) -> list[PairEstimate]:
+        pairs = self._pairs(port, list(itertools.combinations(cand.stored, 2)))
         return [p for p in pairs if p is not None and self.admissible(p)]
 
-    def _decide_now(self, filt, cand: Candidate, why: str) -> list[MeasurementStatus]:
-        choice = self.choose(self._admissible_stored_pairs(filt, cand), forced=True)
+    def _decide_now(self, port, cand: Candidate, why: str) -> list[MeasurementStatus]:
+        choice = self.choose(self._admissible_stored_pairs(port, cand), forced=True)
         if choice is not None:
             self.counters[f"initialized_on_{why}"] += 1
-            return self._initialize(filt, cand, choice, None, why)
+            return self._initialize(port, cand, choice, None, why)
         self.counters[f"dropped_{why}"] += 1
-        self._discard(filt, cand)
+        self._discard(port, cand)
         return []
 
-    def _discard(self, filt, cand: Candidate) -> None:
-        filt.state.remove_many([s.clone for s in cand.stored])  # one pass, not one per clone
+    def _discard(self, port, cand: Candidate) -> None:
+        port.remove([s.clone for s in cand.stored])  # one pass, not one per clone
         self._n_clones -= len(cand.stored)
         del self.candidates[cand.source_id]
 
-    def _initialize(self, filt, cand, pair: PairEstimate, current: Sighting | None, trigger: str):
+    def _initialize(self, port, cand, pair: PairEstimate, current: Sighting | None, trigger: str):
         lid = cand.source_id
-        if len(filt.landmarks) >= filt.config.max_landmarks:
+        if port.map_full():
             self.counters["map_full"] += 1
-            self._discard(filt, cand)
-            return [_status(filt.t, lid, "map_full")]
+            self._discard(port, cand)
+            return [_status(port.t, lid, "map_full")]
         key = ("lm", lid)
-        filt.state.augment(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
+        port.add_block(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
         point_from_pair = pair.ix.point.copy()
         # The bearings not used by the pair carry information too: fuse them against their clones.
         rows = [
-            filt.bearing_row(lid, "stored", s.z, s.pan, s.sigma**2, s.clone, key)
+            port.bearing_row(lid, "stored", s.z, s.pan, s.sigma**2, s.clone, key)
             for s in cand.stored
             if s is not pair.a and s is not pair.b
         ]
-        statuses = filt.fuse(rows)
-        self._discard(filt, cand)
-        filt.add_landmark(
+        statuses = port.fuse(rows)
+        self._discard(port, cand)
+        port.map_landmark(
             lid,
+            key,
             InitRecord(
                 source_id=lid,
-                t=filt.t,
+                t=port.t,
                 first_t=cand.first_t,
                 sightings=cand.seen,
                 parallax=pair.ix.parallax,
                 point_from_pair=point_from_pair,
-                point=filt.state.mean(key).copy(),
-                cov=filt.state.cov(key).copy(),
+                point=port.mean(key),
+                cov=port.cov(key),
                 method=self.name,
                 trigger=trigger,
             ),
-            key,
         )
         self.counters["initialized"] += 1
         if current is not None:
-            statuses.append(_status(filt.t, lid, "initialized"))
+            statuses.append(_status(port.t, lid, "initialized"))
         return statuses
 
 

@@ -37,15 +37,15 @@ class InverseDepthInitializer(Initializer):
     def owns(self, source_id: int) -> bool:
         return source_id in self.features
 
-    def process(self, filt, t, pan, sigma, unmapped):
-        state = filt.state
+    def process(self, port, t, pan, sigma, unmapped):
+        x = port.x
         pose_idx = list(POSE)
         rows, new = [], []
         for lid, z in unmapped:
             if lid in self.features:
-                f = state.mean(("idp", lid))
-                off = state.block(("idp", lid)).offset
-                z_hat, Z_pose, Z_f = idp.predict(state.x[pose_idx], f, pan)
+                f = port.mean(("idp", lid))
+                off = port.offset(("idp", lid))
+                z_hat, Z_pose, Z_f = idp.predict(x[pose_idx], f, pan)
                 idx = np.array([*POSE, off, off + 1, off + 2, off + 3])
                 rows.append(
                     Row(lid, "inverse-depth", idx, np.concatenate([Z_pose, Z_f]), wrap(z - z_hat), sigma**2)
@@ -54,49 +54,49 @@ class InverseDepthInitializer(Initializer):
                 self.features[lid] = (first_t, n + 1)
             else:
                 new.append((lid, z))
-        statuses = filt.fuse(rows)
+        statuses = port.fuse(rows)
+        x = port.x  # moved by the update
         for lid, z in new:
-            if len(filt.landmarks) + len(self.features) >= filt.config.max_landmarks:
+            if port.map_full(extra=len(self.features)):
                 self.counters["map_full"] += 1
                 continue
-            f, F_pose, F_z = idp.from_sighting(state.x[pose_idx], pan, z, self.params.rho0)
+            f, F_pose, F_z = idp.from_sighting(x[pose_idx], pan, z, self.params.rho0)
             noise = sigma**2 * np.outer(F_z, F_z)
             noise[3, 3] += self.params.sigma_rho**2
-            state.augment(("idp", lid), f, pose_idx, F_pose, noise)
+            port.add_block(("idp", lid), f, pose_idx, F_pose, noise)
             self.features[lid] = (t, 1)
             self.counters["started"] += 1
-        self._convert_linear(filt, [r.source_id for r in rows])
+        self._convert_linear(port, [r.source_id for r in rows])
         return statuses
 
-    def _convert_linear(self, filt, ids) -> None:
-        state = filt.state
-        cam = state.x[[POSE[1], POSE[2]]]
+    def _convert_linear(self, port, ids) -> None:
+        cam = port.x[[POSE[1], POSE[2]]]
         for lid in ids:
             key = ("idp", lid)
-            f = state.mean(key)
-            sigma_rho = math.sqrt(state.cov(key)[3, 3])
+            f = port.mean(key)
+            sigma_rho = math.sqrt(port.cov(key)[3, 3])
             if idp.linearity_index(f, sigma_rho, cam) >= self.params.linearity_threshold:
                 continue
             p, P_f = idp.to_point(f)
             new_key = ("lm", lid)
-            state.augment(new_key, p, state.block(key).indices, P_f)
-            state.remove(key)
+            port.add_block(new_key, p, port.indices(key), P_f)
+            port.remove([key])
             first_t, n = self.features.pop(lid)
-            filt.add_landmark(
+            port.map_landmark(
                 lid,
+                new_key,
                 InitRecord(
                     source_id=lid,
-                    t=filt.t,
+                    t=port.t,
                     first_t=first_t,
                     sightings=n,
                     parallax=float("nan"),
                     point_from_pair=p.copy(),
-                    point=state.mean(new_key).copy(),
-                    cov=state.cov(new_key).copy(),
+                    point=port.mean(new_key),
+                    cov=port.cov(new_key),
                     method=self.name,
                     trigger="linearity",
                 ),
-                new_key,
             )
             self.counters["initialized"] += 1
 
@@ -106,13 +106,13 @@ class InverseDepthInitializer(Initializer):
     def shift_time(self, dt: float) -> None:
         self.features = {lid: (t + dt, n) for lid, (t, n) in self.features.items()}
 
-    def pending(self, filt) -> list[Pending]:
+    def pending(self, port) -> list[Pending]:
         out = []
         for lid, (first_t, n) in self.features.items():
-            f = filt.state.mean(("idp", lid))
+            f = port.mean(("idp", lid))
             point = cov = None
             if f[3] > 0:
                 point, P_f = idp.to_point(f)
-                cov = P_f @ filt.state.cov(("idp", lid)) @ P_f.T
+                cov = P_f @ port.cov(("idp", lid)) @ P_f.T
             out.append(Pending(lid, n, first_t, point, cov))
         return out

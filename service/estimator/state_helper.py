@@ -1,0 +1,82 @@
+"""The one place an initializer's decisions change the state: ``FilterPort`` on an ``EkfSlam``.
+
+An initializer (``initializers/``) sees only this port. Its reads are values (the mean as a
+read-only view); its changes are a few named operations, each applied here to the state and
+the map, so the filter's invariants (blocks, first estimates, the landmark table) are kept in
+one place whatever the initializer.
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Hashable, Sequence
+
+import numpy as np
+
+from .initializers.base import InitRecord
+from .updater import MeasurementStatus, Row
+from .vehicle import POSE
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .filter import EkfSlam
+
+
+class InitializerPort:
+    def __init__(self, filt: "EkfSlam"):
+        self._filt = filt
+
+    @property
+    def t(self) -> float:
+        assert self._filt.t is not None, "an initializer runs inside an update"
+        return self._filt.t
+
+    @property
+    def x(self) -> np.ndarray:
+        v = self._filt.state.x.view()
+        v.flags.writeable = False
+        return v
+
+    @property
+    def max_clones(self) -> int:
+        return int(self._filt.config.max_clones)
+
+    def map_full(self, extra: int = 0) -> bool:
+        return len(self._filt.landmarks) + extra >= self._filt.config.max_landmarks
+
+    def offset(self, key: Hashable) -> int:
+        return self._filt.state.block(key).offset
+
+    def indices(self, key: Hashable) -> np.ndarray:
+        return self._filt.state.block(key).indices
+
+    def mean(self, key: Hashable) -> np.ndarray:
+        return self._filt.state.mean(key).copy()
+
+    def cov(self, key: Hashable) -> np.ndarray:
+        return self._filt.state.cov(key).copy()
+
+    def sub_cov(self, idx) -> np.ndarray:
+        return self._filt.state.sub_cov(idx)
+
+    def sub_covs(self, idx) -> np.ndarray:
+        return self._filt.state.sub_covs(idx)
+
+    # --- the changes -------------------------------------------------------------------------
+    def clone_pose(self, key: Hashable) -> None:
+        st = self._filt.state
+        # With first-estimates Jacobians the clone keeps the pose the vehicle had before the
+        # last update as its linearization point.
+        st.augment(key, st.x[list(POSE)], list(POSE), np.eye(3), first=self._filt.pose_first_estimate())
+
+    def add_block(self, key: Hashable, mean, idx, G_x, noise=None) -> None:
+        self._filt.state.augment(key, mean, idx, G_x, noise)
+
+    def remove(self, keys: Sequence[Hashable]) -> None:
+        self._filt.state.remove_many(list(keys))
+
+    def bearing_row(self, source_id, kind: str, z: float, pan: float, R: float, clone_key, lm_key) -> Row:
+        return self._filt.bearing_row(source_id, kind, z, pan, R, clone_key, lm_key)
+
+    def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
+        return self._filt.fuse(rows)
+
+    def map_landmark(self, source_id: int, key: Hashable, record: InitRecord) -> None:
+        self._filt.add_landmark(source_id, record, key)
