@@ -242,6 +242,12 @@ class EkfSlam:
         idx = np.array([*pose_idx, lm_off, lm_off + 1])
         return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
 
+    def vehicle_linearization_point(self) -> np.ndarray:
+        """Where an update model linearizes the vehicle: its prior (the estimate before this
+        update's first correction) with FEJ, else the latest estimate. A copy."""
+        src = self._prior_xv if self.fej and self._prior_xv is not None else self.state.x
+        return src[:N_VEHICLE].copy()
+
     def pose_first_estimate(self) -> np.ndarray:
         """The vehicle pose a new clone should keep as its first estimate."""
         src = self._prior_xv if self.fej and self._prior_xv is not None else self.state.x
