@@ -3,8 +3,13 @@
 Variables: the vehicle state ``[psi, vx, vy, x, y]`` at ``t0`` and at every frame time (the
 keyframes), and every landmark seen from at least two keyframes. Factors: a prior on the ``t0``
 state, one preintegrated IMU factor between consecutive keyframes, one factor per bearing. It is
-solved by Levenberg-Marquardt on an analytic sparse Jacobian. No causal filter beats it on
-average, so it is the accuracy limit the filters are reported against.
+solved by Levenberg-Marquardt on an analytic sparse Jacobian.
+
+Two references come from it: the full smoother (``smooth``: every bearing, past and future) and
+the causal optimum (``smooth_prefixes``: the solution on data up to ``t``, read at ``t``), which
+is what a causal filter can at best reach. A solve counts only if its chi-square is plausible
+for its degrees of freedom (``chi2_bounds``), and a landmark is reported only if its solved rays
+have the parallax to place it (``placeable``).
 
 ``cost`` is chi-square: the sum of squared whitened residuals (not half of it).
 """
@@ -17,6 +22,7 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
+from scipy.stats import chi2
 
 from ..samples import BearingFrame, ImuSample
 from . import bearing, vehicle
@@ -25,6 +31,16 @@ from .angles import wrap
 #: Two rays closer than this to parallel give a point dominated by noise (the error grows as
 #: 1 / sin(parallax)), or one at near-infinity that stalls the solver: such a landmark is dropped.
 MIN_PARALLAX = math.radians(0.5)
+
+#: A landmark is placed only if the rays from its solved camera positions to its solved point
+#: spread over at least this many bearing sigmas (and MIN_PARALLAX): with less, its depth cannot
+#: be told from infinity, and the solver may put it hundreds of km away (the initializers'
+#: parallax significance test uses 3 sigma too).
+PLACE_SIGMAS = 3.0
+
+#: A solve counts only if its chi-square lies inside this two-sided interval of chi2(dof): the
+#: optimizer also stops when it stalls in a wrong basin, and that is not a solution.
+PLAUSIBLE_LEVEL = 0.999
 
 #: Added, relative, to the diagonal of each preintegrated covariance. With a single IMU piece
 #: between two keyframes the covariance has rank 3 (a held input ties dp to dv exactly); this
@@ -180,8 +196,51 @@ class SmootherResult:
     dof: int  # residuals minus unknowns: cost ~ dof when the model fits and the basin is right
     initial_cost: float
     iterations: int
-    converged: bool
+    converged: bool  # the optimizer stopped on a small step or gain (it also does when it stalls)
     dropped: dict[int, str] = field(default_factory=dict)  # landmark id -> why it was left out
+    #: Landmarks solved but not reported: their solved rays lack the parallax to place them.
+    unplaced: dict[int, str] = field(default_factory=dict)
+    chi2_bounds: tuple[float, float] = (0.0, math.inf)
+
+    @property
+    def plausible(self) -> bool:
+        """The chi-square is inside its 99.9% interval for the degrees of freedom."""
+        return self.chi2_bounds[0] <= self.cost <= self.chi2_bounds[1]
+
+    @property
+    def ok(self) -> bool:
+        """Converged to a plausible minimum: only such a solve counts as a reference."""
+        return self.converged and self.plausible
+
+    @property
+    def failure(self) -> str:
+        """Why the solve does not count ("" if it does)."""
+        if not self.plausible:
+            d = max(self.dof, 1)
+            lo, hi = self.chi2_bounds
+            return f"chi2/dof {self.cost / d:.2f} outside [{lo / d:.2f}, {hi / d:.2f}]"
+        return "" if self.converged else f"not converged in {self.iterations} iterations"
+
+
+def chi2_bounds(dof: int, level: float = PLAUSIBLE_LEVEL) -> tuple[float, float]:
+    """Two-sided ``level`` interval of a chi-square with ``dof`` degrees of freedom."""
+    if dof < 1:
+        return 0.0, math.inf
+    a = 0.5 * (1.0 - level)
+    return float(chi2.ppf(a, dof)), float(chi2.isf(a, dof))
+
+
+def solved_parallax(cameras: np.ndarray, point: np.ndarray) -> float:
+    """The widest angle (rad) between the rays from ``cameras`` (n, 2) to ``point``."""
+    d = np.asarray(point, dtype=float) - np.asarray(cameras, dtype=float).reshape(-1, 2)
+    a = np.arctan2(d[:, 1], d[:, 0])
+    rel = wrap(a - a[0])
+    return float(rel.max() - rel.min())
+
+
+def placeable(parallax: float, sigma: float) -> bool:
+    """Whether rays spread over ``parallax`` (rad) with bearing noise ``sigma`` place a point."""
+    return parallax >= max(MIN_PARALLAX, PLACE_SIGMAS * sigma)
 
 
 class SmootherProblem:
@@ -240,18 +299,10 @@ class SmootherProblem:
         qp = _rot_t(c, s, Xj[:, 3:5] - Xi[:, 3:5] - Xi[:, 1:3] * T[:, None])
         e = np.column_stack([wrap(Xj[:, 0] - Xi[:, 0] - D[:, 0]), qv - D[:, 1:3], qp - D[:, 3:5]])
         r_imu = np.einsum("kab,kb->ka", self._W, e).ravel()
-        # Bearings.
-        poses = X[self._b_key][:, list(vehicle.POSE)]
-        lms = L[self._b_lm]
-        nb = len(self._b_z)
-        h = np.empty(nb)
-        B_pose = np.empty((nb, 3)) if jacobian else None
-        B_l = np.empty((nb, 2)) if jacobian else None
-        for n, (pose, lm, pan) in enumerate(zip(poses.tolist(), lms.tolist(), self._b_pan)):
-            if jacobian:
-                h[n], B_pose[n], B_l[n] = bearing.predict(pose, lm, pan)
-            else:
-                h[n] = bearing.predict(pose, lm, pan, jacobians=False)
+        # Bearings, vectorized (bearing.predict per row, the same formulas).
+        Xk, lms = X[self._b_key], L[self._b_lm]
+        dx, dy = lms[:, 0] - Xk[:, vehicle.X], lms[:, 1] - Xk[:, vehicle.Y]
+        h = wrap(np.arctan2(dy, dx) - Xk[:, vehicle.PSI] - self._b_pan)
         r_b = self._b_w * wrap(self._b_z - h)
         r = np.concatenate([r_prior, r_imu, r_b])
         if not jacobian:
@@ -268,8 +319,12 @@ class SmootherProblem:
         R_xi[:, 3:5, 1:3] = -Rt * T[:, None, None]
         R_xi[:, 3:5, 3:5], R_xj[:, 3:5, 3:5] = -Rt, Rt
         imu_vals = np.concatenate([self._W @ R_xi, self._W @ R_xj], axis=2).ravel()
-        # r = w wrap(z - h): dr = -w dh.
-        b_vals = -(self._b_w[:, None] * np.column_stack([B_pose, B_l])).ravel()
+        # r = w wrap(z - h): dr = -w dh, with dh/d[psi, x, y, xl, yl] = [-1, dy/q, -dx/q, -dy/q, dx/q].
+        q = dx * dx + dy * dy
+        if np.any(q < 1e-18):
+            raise ValueError("bearing undefined: a landmark coincides with a camera")
+        B = np.column_stack([-np.ones_like(q), dy / q, -dx / q, -dy / q, dx / q])
+        b_vals = -(self._b_w[:, None] * B).ravel()
         vals = np.concatenate([self._W0.ravel(), imu_vals, b_vals])
         J = sp.csr_matrix((vals, (self._rows, self._cols)), shape=(self.m, self.n))
         return r, J
@@ -312,22 +367,38 @@ def _timeline(imu_t: np.ndarray, t0: float, frame_t: np.ndarray):
     return dts, src, interval
 
 
-def build_problem(
-    imu: Sequence[ImuSample],
-    frames: Sequence[BearingFrame],
-    *,
-    t0: float,
-    x0: np.ndarray,
-    P0: np.ndarray,
-    imu_density: np.ndarray,
-    sigma_bearing: float,
-    initial_states: np.ndarray | None = None,
-    initial_landmarks: dict[int, np.ndarray] | None = None,
-) -> tuple[SmootherProblem, np.ndarray, dict[int, str]]:
-    """Validate the data, preintegrate, and set up the problem.
+@dataclass(frozen=True)
+class _Data:
+    """A run's data, validated and preintegrated once; any prefix of it is assembled from this."""
 
-    Returns ``(problem, x_init, dropped)``. See ``smooth`` for the arguments.
-    """
+    times: np.ndarray  # (K+1,): t0, then every frame time
+    x0: np.ndarray
+    W0: np.ndarray
+    deltas: np.ndarray  # (K, 5) preintegrated IMU between keyframes
+    Ts: np.ndarray  # (K,)
+    W_imu: np.ndarray  # (K, 5, 5)
+    # Sightings, sorted by (landmark id, keyframe): keyframe index 1..K, id, bearing, pan, weight.
+    s_key: np.ndarray
+    s_lid: np.ndarray
+    s_z: np.ndarray
+    s_pan: np.ndarray
+    s_w: np.ndarray
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.Ts)
+
+    def dead_reckoning(self, start: np.ndarray, k0: int, k1: int) -> np.ndarray:
+        """States at keyframes ``k0..k1`` composed from ``start`` (the state at ``k0``)."""
+        states = np.empty((k1 - k0 + 1, 5))
+        states[0] = start
+        for n, k in enumerate(range(k0, k1)):
+            states[n + 1] = _compose(states[n], self.deltas[k], self.Ts[k])
+        return states
+
+
+def _prepare(imu, frames, *, t0, x0, P0, imu_density, sigma_bearing) -> _Data:
+    """Validate the data and preintegrate the IMU between consecutive frames."""
     if not isinstance(t0, (int, float)) or isinstance(t0, bool) or not math.isfinite(t0):
         raise ValueError(f"t0: expected a finite number, got {t0!r}")
     x0 = _as_array("x0", x0, (5,))
@@ -372,59 +443,131 @@ def build_problem(
     W_imu = np.linalg.inv(np.linalg.cholesky(covs))
     Ts = np.diff(np.concatenate([[t0], frame_t]))
 
-    if initial_states is None:
-        states = np.empty((K + 1, 5))
-        states[0] = x0
-        for k in range(K):
-            states[k + 1] = _compose(states[k], deltas[k], Ts[k])
-    else:
-        states = _as_array("initial_states", initial_states, (K + 1, 5))
-
-    # Sightings: (keyframe index 1..K, landmark id, bearing, pan, weight).
-    sightings: dict[int, list[tuple[int, float, float, float]]] = {}
+    rows = []
     for k, f in enumerate(frames, start=1):
         w = 1.0 / (f.sigma if f.sigma is not None else sigma_bearing)
-        for lid, z in f.obs:
-            sightings.setdefault(lid, []).append((k, z, f.pan, w))
-    initial_landmarks = dict(initial_landmarks or {})
-    dropped: dict[int, str] = {}
-    landmarks: dict[int, np.ndarray] = {}
-    for lid in sorted(sightings):
-        seen = sightings[lid]
-        if len(seen) < 2:  # one sighting per frame, so this counts distinct keyframes
-            dropped[lid] = "seen from fewer than 2 poses"
-            continue
-        if lid in initial_landmarks:
-            landmarks[lid] = _as_array(f"initial_landmarks[{lid}]", initial_landmarks[lid], (2,))
-            continue
-        keys = np.array([k for k, _, _, _ in seen])
-        rays = np.array([bearing.absolute_ray(states[k, vehicle.PSI], pan, z) for k, z, pan, _ in seen])
-        point, reason = triangulate(states[keys][:, [vehicle.X, vehicle.Y]], rays)
-        if point is None:
-            dropped[lid] = reason
-        else:
-            landmarks[lid] = point
-
-    ids = sorted(landmarks)
-    column = {lid: n for n, lid in enumerate(ids)}
-    rows = [(k, column[lid], z, pan, w) for lid in ids for k, z, pan, w in sightings[lid]]
+        rows += [(lid, k, z, f.pan, w) for lid, z in f.obs]
     b = np.array(rows, dtype=float).reshape(-1, 5)
-    problem = SmootherProblem(
+    b = b[np.lexsort((b[:, 1], b[:, 0]))]
+    return _Data(
         times=np.concatenate([[t0], frame_t]),
         x0=x0,
         W0=W0,
         deltas=deltas,
         Ts=Ts,
         W_imu=W_imu,
-        b_key=b[:, 0].astype(int),
-        b_lm=b[:, 1].astype(int),
-        b_z=b[:, 2],
-        b_pan=b[:, 3].tolist(),
-        b_w=b[:, 4],
+        s_key=b[:, 1].astype(int),
+        s_lid=b[:, 0].astype(int),
+        s_z=b[:, 2],
+        s_pan=b[:, 3],
+        s_w=b[:, 4],
+    )
+
+
+def _assemble(data: _Data, K: int, states: np.ndarray, initial_landmarks: dict):
+    """The problem over the first ``K`` frames, started from ``states`` ``(K+1, 5)``."""
+    mask = data.s_key <= K
+    key, lid, z, pan, w = data.s_key[mask], data.s_lid[mask], data.s_z[mask], data.s_pan[mask], data.s_w[mask]
+    ids_seen, first, counts = np.unique(lid, return_index=True, return_counts=True)
+    dropped: dict[int, str] = {}
+    landmarks: dict[int, np.ndarray] = {}
+    for l, a, c in zip(ids_seen.tolist(), first.tolist(), counts.tolist()):
+        if c < 2:  # one sighting per frame, so this counts distinct keyframes
+            dropped[l] = "seen from fewer than 2 poses"
+            continue
+        if l in initial_landmarks:
+            landmarks[l] = _as_array(f"initial_landmarks[{l}]", initial_landmarks[l], (2,))
+            continue
+        rows = slice(a, a + c)
+        keys = key[rows]
+        rays = wrap(states[keys, vehicle.PSI] + pan[rows] + z[rows])
+        point, reason = triangulate(states[keys][:, [vehicle.X, vehicle.Y]], rays)
+        if point is None:
+            dropped[l] = reason
+        else:
+            landmarks[l] = point
+    ids = sorted(landmarks)
+    keep = np.isin(lid, ids)
+    problem = SmootherProblem(
+        times=data.times[: K + 1],
+        x0=data.x0,
+        W0=data.W0,
+        deltas=data.deltas[:K],
+        Ts=data.Ts[:K],
+        W_imu=data.W_imu[:K],
+        b_key=key[keep],
+        b_lm=np.searchsorted(np.array(ids, dtype=int), lid[keep]),
+        b_z=z[keep],
+        b_pan=pan[keep],
+        b_w=w[keep],
         landmark_ids=ids,
     )
     x_init = np.concatenate([states.ravel(), np.array([landmarks[i] for i in ids]).reshape(-1)])
     return problem, x_init, dropped
+
+
+def build_problem(
+    imu: Sequence[ImuSample],
+    frames: Sequence[BearingFrame],
+    *,
+    t0: float,
+    x0: np.ndarray,
+    P0: np.ndarray,
+    imu_density: np.ndarray,
+    sigma_bearing: float,
+    initial_states: np.ndarray | None = None,
+    initial_landmarks: dict[int, np.ndarray] | None = None,
+) -> tuple[SmootherProblem, np.ndarray, dict[int, str]]:
+    """Validate the data, preintegrate, and set up the problem.
+
+    Returns ``(problem, x_init, dropped)``. See ``smooth`` for the arguments.
+    """
+    data = _prepare(imu, frames, t0=t0, x0=x0, P0=P0, imu_density=imu_density, sigma_bearing=sigma_bearing)
+    K = data.n_frames
+    if initial_states is None:
+        states = data.dead_reckoning(data.x0, 0, K)
+    else:
+        states = _as_array("initial_states", initial_states, (K + 1, 5))
+    return _assemble(data, K, states, dict(initial_landmarks or {}))
+
+
+def _solve(problem: SmootherProblem, x_init, dropped, max_iterations: int, ftol: float = 1e-9) -> SmootherResult:
+    sol = levenberg_marquardt(problem.evaluate, x_init, max_iterations=max_iterations, ftol=ftol)
+    X, L = problem.split(sol.x)
+    states = X.copy()
+    states[:, vehicle.PSI] = wrap(states[:, vehicle.PSI])
+    # Re-check every landmark's parallax on the solved geometry: the check before the solve saw
+    # noisy rays from the initial trajectory.
+    cams = X[problem._b_key][:, [vehicle.X, vehicle.Y]]
+    bounds = np.searchsorted(problem._b_lm, np.arange(len(problem.landmark_ids) + 1))
+    landmarks, unplaced = {}, {}
+    for n, lid in enumerate(problem.landmark_ids):
+        rows = slice(bounds[n], bounds[n + 1])
+        par = solved_parallax(cams[rows], L[n])
+        sigma = 1.0 / float(np.median(problem._b_w[rows]))
+        if placeable(par, sigma):
+            landmarks[lid] = L[n].copy()
+        else:
+            unplaced[lid] = f"solved parallax {math.degrees(par):.2f} deg < {math.degrees(max(MIN_PARALLAX, PLACE_SIGMAS * sigma)):.2f} deg"
+    dof = problem.m - problem.n
+    return SmootherResult(
+        times=problem.times,
+        states=states,
+        landmarks=landmarks,
+        cost=sol.cost,
+        dof=dof,
+        initial_cost=sol.initial_cost,
+        iterations=sol.iterations,
+        converged=sol.converged,
+        dropped=dropped,
+        unplaced=unplaced,
+        chi2_bounds=chi2_bounds(dof),
+    )
+
+
+def _check_iterations(max_iterations) -> None:
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or max_iterations < 1:
+        raise ValueError(f"max_iterations: expected an integer >= 1, got {max_iterations!r}")
 
 
 def smooth(
@@ -449,10 +592,10 @@ def smooth(
     (rad) unless a frame sets its own. ``initial_states`` ``(K+1, 5)`` at ``t0`` and the frame
     times, else dead reckoning from ``x0``; landmarks missing from ``initial_landmarks`` are
     triangulated from the initial trajectory. Landmarks seen from fewer than two keyframes, or
-    that cannot be triangulated, are left out and listed in ``dropped``.
+    that cannot be triangulated, are left out and listed in ``dropped``; those solved without the
+    parallax to place them are listed in ``unplaced``. Check ``ok`` before using the result.
     """
-    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or max_iterations < 1:
-        raise ValueError(f"max_iterations: expected an integer >= 1, got {max_iterations!r}")
+    _check_iterations(max_iterations)
     problem, x_init, dropped = build_problem(
         imu,
         frames,
@@ -464,18 +607,78 @@ def smooth(
         initial_states=initial_states,
         initial_landmarks=initial_landmarks,
     )
-    sol = levenberg_marquardt(problem.evaluate, x_init, max_iterations=max_iterations)
-    X, L = problem.split(sol.x)
-    states = X.copy()
-    states[:, vehicle.PSI] = wrap(states[:, vehicle.PSI])
-    return SmootherResult(
-        times=problem.times,
-        states=states,
-        landmarks={lid: L[n].copy() for n, lid in enumerate(problem.landmark_ids)},
-        cost=sol.cost,
-        dof=problem.m - problem.n,
-        initial_cost=sol.initial_cost,
-        iterations=sol.iterations,
-        converged=sol.converged,
-        dropped=dropped,
-    )
+    return _solve(problem, x_init, dropped, max_iterations)
+
+
+#: Prefix solves stop once an accepted step gains less than this, relative. The last steps of a
+#: warm start creep along the flat depth of newly seen landmarks; measured on webmap seed 5000,
+#: 1e-6 moves the causal optimum's position RMSE by 0.1% against 1e-9, at 60% of the cost.
+PREFIX_FTOL = 1e-6
+
+
+@dataclass
+class PrefixSolution:
+    """The smoothing solution on the first ``frames`` frames, read at its last frame."""
+
+    frames: int
+    t: float
+    state: np.ndarray  # (5,) at t: the causal optimum's estimate
+    cost: float
+    dof: int
+    ok: bool
+    failure: str
+    iterations: int
+    start: str  # "warm" (the previous prefix's solution) or "fallback" (the given trajectory)
+
+
+def smooth_prefixes(
+    imu: Sequence[ImuSample],
+    frames: Sequence[BearingFrame],
+    ends: Sequence[int],
+    *,
+    t0: float,
+    x0: np.ndarray,
+    P0: np.ndarray,
+    imu_density: np.ndarray,
+    sigma_bearing: float,
+    fallback_states: np.ndarray | None = None,
+    max_iterations: int = 30,
+) -> list[PrefixSolution]:
+    """The causal optimum: the smoothing solution on each prefix ``frames[:k]`` for ``k`` in
+    ``ends`` (increasing), read at its last frame, so the estimate at ``t`` uses data up to ``t``.
+
+    Each prefix starts from the previous prefix's solution extended by dead reckoning. When
+    ``fallback_states`` ``(K+1, 5)`` is given (e.g. a filter's trajectory), a second start from
+    it is solved too when the warm start fails or when it starts below the warm solution's cost,
+    and the lower cost is kept.
+    """
+    _check_iterations(max_iterations)
+    data = _prepare(imu, frames, t0=t0, x0=x0, P0=P0, imu_density=imu_density, sigma_bearing=sigma_bearing)
+    ends = [int(k) for k in ends]
+    if any(not 1 <= k <= data.n_frames for k in ends) or any(b <= a for a, b in zip(ends, ends[1:])):
+        raise ValueError(f"ends: expected increasing frame counts in [1, {data.n_frames}]")
+    if fallback_states is not None:
+        fallback_states = _as_array("fallback_states", fallback_states, (data.n_frames + 1, 5))
+    out: list[PrefixSolution] = []
+    prev: SmootherResult | None = None
+    prev_k = 0
+    for k in ends:
+        if prev is None:
+            states = data.dead_reckoning(data.x0, 0, k)
+            lms: dict = {}
+        else:
+            states = np.vstack([prev.states, data.dead_reckoning(prev.states[-1], prev_k, k)[1:]])
+            lms = prev.landmarks
+        problem, x_warm, dropped = _assemble(data, k, states, lms)
+        res, start = _solve(problem, x_warm, dropped, max_iterations, PREFIX_FTOL), "warm"
+        if fallback_states is not None:
+            problem, x_fb, dropped = _assemble(data, k, fallback_states[: k + 1], {})
+            r0 = problem.evaluate(x_fb)
+            if not res.ok or float(r0 @ r0) < res.cost:
+                alt = _solve(problem, x_fb, dropped, max_iterations, PREFIX_FTOL)
+                if alt.cost < res.cost:
+                    res, start = alt, "fallback"
+        out.append(PrefixSolution(k, float(res.times[-1]), res.states[-1].copy(), res.cost, res.dof,
+                                  res.ok, res.failure, res.iterations, start))
+        prev, prev_k = res, k
+    return out

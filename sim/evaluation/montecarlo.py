@@ -1,7 +1,13 @@
 """Monte Carlo over scenarios x seeds x initializers, aggregated into a report.
 
 Each (scenario, seed) job simulates one run and passes the same data to every filter and to the
-batch optimum, so ratios between them compare like with like.
+references (the full smoother and the causal optimum), so they compare like with like.
+
+Every figure is reported as its median and its mean with a 95% bootstrap confidence interval
+(percentile bootstrap over the runs, fixed seed: the same runs give the same report). Ratios are
+ratios of the aggregated figures (the mean filter RMSE over the mean reference RMSE), never means
+of per-run ratios. Figures pooled over landmarks resample whole runs, since a run's landmarks
+share its trajectory error.
 """
 from __future__ import annotations
 
@@ -11,11 +17,17 @@ import os
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.stats import chi2, wilcoxon
 
 from service.estimator.initializers import NAMES
 
-from .runner import BatchMetrics, RunMetrics, evaluate_run
+from .runner import CAUSAL_SPACING, NOMINAL_OUTLIER_RATE, OUTLIER_NEES, BatchMetrics, RunMetrics, evaluate_run
+
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 20131129  # fixed, so a report is reproducible from its runs
+CI_LEVEL = 0.95
+#: The initializer every other one is compared with, run by run.
+REFERENCE_INITIALIZER = "constrained"
 
 
 @dataclass
@@ -24,10 +36,12 @@ class Job:
     seed: int
     initializers: tuple[str, ...]
     batch: bool
+    causal_spacing: float | None = CAUSAL_SPACING
 
 
 def _work(job: Job):
-    metrics, batch = evaluate_run(job.scenario, job.seed, job.initializers, batch=job.batch)
+    metrics, batch = evaluate_run(job.scenario, job.seed, job.initializers, batch=job.batch,
+                                  causal_spacing=job.causal_spacing)
     return job.scenario, job.seed, metrics, batch
 
 
@@ -59,16 +73,95 @@ def anees_band(runs: int, dof: int, level: float = 0.95) -> tuple[float, float]:
     return chi2.ppf(a, runs * dof) / runs, chi2.ppf(1.0 - a, runs * dof) / runs
 
 
-def _mean(values) -> float:
-    v = np.asarray(list(values), dtype=float)
-    v = v[np.isfinite(v)]
-    return float(np.mean(v)) if v.size else math.nan
+# --- statistics --------------------------------------------------------------------------------
 
 
-def _median(values) -> float:
+def _resamples(n: int) -> np.ndarray:
+    """(B, n) run indices; the same for every figure of ``n`` runs, so paired figures pair."""
+    return np.random.default_rng(BOOTSTRAP_SEED).integers(0, n, size=(BOOTSTRAP_RESAMPLES, n))
+
+
+def _ci(boot: np.ndarray) -> list[float]:
+    boot = boot[np.isfinite(boot)]
+    if boot.size == 0:
+        return [math.nan, math.nan]
+    a = 100.0 * (1.0 - CI_LEVEL) / 2.0
+    return [float(np.percentile(boot, a)), float(np.percentile(boot, 100.0 - a))]
+
+
+def describe(values) -> dict:
+    """Median and mean of per-run values, with the bootstrap CI of the mean (non-finite dropped)."""
     v = np.asarray(list(values), dtype=float)
     v = v[np.isfinite(v)]
-    return float(np.median(v)) if v.size else math.nan
+    if v.size == 0:
+        return {"n": 0, "median": math.nan, "mean": math.nan, "ci": [math.nan, math.nan]}
+    boot = v[_resamples(v.size)].mean(axis=1)
+    return {"n": int(v.size), "median": float(np.median(v)), "mean": float(v.mean()), "ci": _ci(boot)}
+
+
+def describe_pooled(per_run: list) -> dict:
+    """Median and mean over every item of every run (e.g. every landmark), CI by resampling runs."""
+    arrays = [np.asarray(a, dtype=float) for a in per_run]
+    arrays = [a[np.isfinite(a)] for a in arrays]
+    allv = np.concatenate(arrays) if arrays else np.array([])
+    if allv.size == 0:
+        return {"n": 0, "median": math.nan, "mean": math.nan, "ci": [math.nan, math.nan]}
+    sums = np.array([a.sum() for a in arrays])
+    counts = np.array([a.size for a in arrays], dtype=float)
+    idx = _resamples(len(arrays))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        boot = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)
+    return {"n": int(allv.size), "median": float(np.median(allv)), "mean": float(allv.mean()), "ci": _ci(boot)}
+
+
+def ratio(numerator, denominator) -> dict:
+    """``sum(num) / sum(den)`` over the runs where both are finite (the ratio of the means), with
+    a paired bootstrap CI (the same resampled runs on both sides)."""
+    a, b = np.asarray(list(numerator), dtype=float), np.asarray(list(denominator), dtype=float)
+    ok = np.isfinite(a) & np.isfinite(b)
+    a, b = a[ok], b[ok]
+    if a.size == 0 or b.sum() <= 0:
+        return {"n": int(a.size), "value": math.nan, "ci": [math.nan, math.nan]}
+    idx = _resamples(a.size)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        boot = a[idx].sum(axis=1) / b[idx].sum(axis=1)
+    return {"n": int(a.size), "value": float(a.sum() / b.sum()), "ci": _ci(boot)}
+
+
+def ratio_of_rms(sq_num, sq_den) -> dict:
+    """Ratio of pooled RMSEs from per-run sums of squares (same item counts on both sides)."""
+    r = ratio(sq_num, sq_den)
+    return {"n": r["n"], "value": math.sqrt(r["value"]), "ci": [math.sqrt(c) for c in r["ci"]]}
+
+
+def fraction(counts, totals) -> dict:
+    """Pooled fraction ``sum(counts) / sum(totals)``, CI by resampling runs."""
+    r = ratio(counts, totals)
+    return {"n": int(np.nansum(np.asarray(list(totals), dtype=float))), "value": r["value"], "ci": r["ci"]}
+
+
+def paired(a, b) -> dict:
+    """Run-by-run comparison of a lower-is-better figure: ``a`` (the reference initializer)
+    against ``b`` on the same runs. Wins, the median of ``b - a`` with a bootstrap CI, and the
+    Wilcoxon signed-rank test: two-sided, and one-sided for "``a`` is worse"."""
+    a, b = np.asarray(list(a), dtype=float), np.asarray(list(b), dtype=float)
+    ok = np.isfinite(a) & np.isfinite(b)
+    a, b = a[ok], b[ok]
+    d = b - a
+    out = {
+        "n": int(d.size),
+        "wins_a": int(np.count_nonzero(d > 0)),
+        "wins_b": int(np.count_nonzero(d < 0)),
+        "ties": int(np.count_nonzero(d == 0)),
+        "median_diff": float(np.median(d)) if d.size else math.nan,
+        "median_diff_ci": _ci(np.median(d[_resamples(d.size)], axis=1)) if d.size else [math.nan] * 2,
+        "p_two_sided": math.nan,
+        "p_a_worse": math.nan,
+    }
+    if np.count_nonzero(d) >= 1:
+        out["p_two_sided"] = float(wilcoxon(d, alternative="two-sided").pvalue)
+        out["p_a_worse"] = float(wilcoxon(d, alternative="less").pvalue)  # b - a < 0: b better
+    return out
 
 
 def consistency(runs: list[RunMetrics], attr: str, dof: int) -> dict:
@@ -79,10 +172,12 @@ def consistency(runs: list[RunMetrics], attr: str, dof: int) -> dict:
     t = runs[0].t[:n]
     inside = (series >= lo) & (series <= hi)
     above = np.flatnonzero(series > hi)
+    mean = float(np.mean(series))
     return {
         "dof": dof,
         "band": [lo, hi],
-        "mean": float(np.mean(series)),
+        "mean": mean,
+        "mean_in_band": bool(lo <= mean <= hi),
         "final": float(series[-1]),
         "fraction_in_band": float(np.mean(inside)),
         "fraction_above": float(np.mean(series > hi)),
@@ -92,8 +187,106 @@ def consistency(runs: list[RunMetrics], attr: str, dof: int) -> dict:
     }
 
 
+# --- aggregation -------------------------------------------------------------------------------
+
+
+def _common_sq(r: RunMetrics, b: BatchMetrics) -> tuple[float, float]:
+    """Sums of squared landmark errors of filter and smoother over the landmarks both placed."""
+    common = sorted(set(r.landmark_errors) & set(b.landmark_errors))
+    return (float(sum(r.landmark_errors[i] ** 2 for i in common)),
+            float(sum(b.landmark_errors[i] ** 2 for i in common)))
+
+
+def _filter_row(runs: list[RunMetrics], batches: list[BatchMetrics | None]) -> dict:
+    started = [r.features_started for r in runs]
+    row = {
+        "runs": len(runs),
+        "init_err": describe_pooled([r.init_err for r in runs]),
+        "init_err_pair": describe_pooled([r.init_err_pair for r in runs]),
+        "landmark_rmse": describe(r.landmark_rmse for r in runs),
+        "pos_rmse": describe(r.pos_rmse for r in runs),
+        "heading_rmse_deg": describe(math.degrees(r.heading_rmse) for r in runs),
+        "final_pos_err": describe(r.final_pos_err for r in runs),
+        "landmarks_initialized": describe(r.landmarks_initialized for r in runs),
+        "landmarks_scored": describe(r.landmarks_scored for r in runs),
+        "landmarks_unplaced": describe(r.landmarks_unplaced for r in runs),
+        "conversion": fraction([r.landmarks_initialized for r in runs], started) if sum(started) else None,
+        "time_to_init": describe_pooled([r.time_to_init for r in runs]),
+        "sightings_to_init": describe_pooled([r.sightings_to_init for r in runs]),
+        "outliers": describe(r.outliers for r in runs),
+        "outlier_fraction": fraction([r.outliers for r in runs], [r.landmarks_scored for r in runs]),
+        "rejected": describe(r.rejected for r in runs),
+        "mean_nis": describe(r.mean_nis for r in runs),
+        "runtime_s": describe(r.runtime_s for r in runs),
+        "anees_pose": consistency(runs, "nees_pose", 3),
+        "anees_pos": consistency(runs, "nees_pos", 2),
+    }
+    row["outlier_fraction"]["nominal"] = NOMINAL_OUTLIER_RATE
+    row["outlier_fraction"]["to_nominal"] = row["outlier_fraction"]["value"] / NOMINAL_OUTLIER_RATE
+    if all(b is not None for b in batches):
+        ok = [b.ok for b in batches]
+        row["ratio_smoother"] = ratio([r.pos_rmse for r, k in zip(runs, ok) if k],
+                                      [b.pos_rmse for b, k in zip(batches, ok) if k])
+        sq = [_common_sq(r, b) for r, b, k in zip(runs, batches, ok) if k]
+        row["ratio_landmark_smoother"] = ratio_of_rms([f for f, _ in sq], [o for _, o in sq])
+        if all(b.causal for b in batches):
+            for phase in ("all", "lap2", "closure"):
+                row[f"ratio_causal_{phase}"] = ratio([r.causal[phase] for r in runs],
+                                                     [b.causal[phase] for b in batches])
+            row["pos_rmse_at_prefixes"] = describe(r.causal["all"] for r in runs)
+    return row
+
+
+def _batch_summary(batches: list[BatchMetrics]) -> dict:
+    ok = [b for b in batches if b.ok]
+    out = {
+        "runs": len(batches),
+        "ok": len(ok),
+        "failures": [b.failure for b in batches if not b.ok],
+        "chi2_dof": describe(b.chi2_dof for b in batches),
+        "pos_rmse": describe(b.pos_rmse for b in ok),
+        "heading_rmse_deg": describe(math.degrees(b.heading_rmse) for b in ok),
+        "landmark_rmse": describe(b.landmark_rmse for b in ok),
+        "landmark_median": describe(b.landmark_median for b in ok),
+        "unplaced": describe(b.unplaced for b in batches),
+        "runtime_s": describe(b.runtime_s for b in batches),
+    }
+    if all(b.causal for b in batches):
+        c = [b.causal for b in batches]
+        out["causal"] = {
+            "spacing_s": c[0]["spacing_s"],
+            "solves": sum(x["solves"] for x in c),
+            "failed": sum(x["failed"] for x in c),
+            "failures": sorted({f for x in c for f in x["failures"]}),
+            "fallback_kept": sum(x["fallback_kept"] for x in c),
+            "pos_rmse": {p: describe(x[p] for x in c) for p in ("all", "lap2", "closure")},
+            "lap2_t": describe(x["lap2_t"] for x in c if x["lap2_t"] is not None),
+            "closure_t": describe(x["closure_t"] for x in c if x["closure_t"] is not None),
+            "runtime_s": describe(x["runtime_s"] for x in c),
+        }
+    return out
+
+
+def _paired_rows(filters: dict[str, list[RunMetrics]]) -> dict:
+    """The reference initializer against each other one, per Jacobian variant, on the same runs."""
+    out = {}
+    for variant, runs in filters.items():
+        name, _, mode = variant.partition("@")
+        ref = REFERENCE_INITIALIZER + (f"@{mode}" if mode else "")
+        if name == REFERENCE_INITIALIZER or ref not in filters:
+            continue
+        base = filters[ref]
+        out[variant] = {
+            "pos_rmse": paired([r.pos_rmse for r in base], [r.pos_rmse for r in runs]),
+            "landmark_rmse": paired([r.landmark_rmse for r in base], [r.landmark_rmse for r in runs]),
+        }
+        if all(r.causal for r in runs + base):
+            out[variant]["pos_rmse_lap2"] = paired([r.causal["lap2"] for r in base], [r.causal["lap2"] for r in runs])
+    return out
+
+
 def aggregate(results) -> dict:
-    """Per scenario: per initializer summary rows, the batch optimum, and ANEES series."""
+    """Per scenario: per variant summary rows, the references, paired comparisons, ANEES series."""
     by_scenario: dict[str, dict] = {}
     for scenario, seed, metrics, batch in results:
         s = by_scenario.setdefault(scenario, {"seeds": [], "filters": {}, "batch": []})
@@ -105,54 +298,12 @@ def aggregate(results) -> dict:
     for scenario, s in by_scenario.items():
         batches: list[BatchMetrics | None] = s["batch"]
         have_batch = all(b is not None for b in batches)
-        rows = {}
-        for name, runs in s["filters"].items():
-            row = {
-                "runs": len(runs),
-                "init_err_median": _median(np.concatenate([r.init_err for r in runs])),
-                "init_err_mean": _mean(np.concatenate([r.init_err for r in runs])),
-                "init_err_pair_median": _median(np.concatenate([r.init_err_pair for r in runs])),
-                "landmark_rmse": _mean(r.landmark_rmse for r in runs),
-                "pos_rmse": _mean(r.pos_rmse for r in runs),
-                "pos_rmse_median": _median(r.pos_rmse for r in runs),
-                "heading_rmse_deg": math.degrees(_mean(r.heading_rmse for r in runs)),
-                "final_pos_err": _mean(r.final_pos_err for r in runs),
-                "landmarks_initialized": _mean(r.landmarks_initialized for r in runs),
-                "time_to_init": _mean(np.concatenate([r.time_to_init for r in runs])),
-                "sightings_to_init": _mean(np.concatenate([r.sightings_to_init for r in runs])),
-                "outliers": _mean(r.outliers for r in runs),
-                "outlier_fraction": _mean(r.outliers / max(r.landmarks_initialized, 1) for r in runs),
-                "rejected": _mean(r.rejected for r in runs),
-                "mean_nis": _mean(r.mean_nis for r in runs),
-                "runtime_s": _mean(r.runtime_s for r in runs),
-                "anees_pose": consistency(runs, "nees_pose", 3),
-                "anees_pos": consistency(runs, "nees_pos", 2),
-            }
-            if have_batch:
-                row["ratio_pos_rmse"] = _mean(r.pos_rmse / b.pos_rmse for r, b in zip(runs, batches))
-                # Landmarks: on the ones both estimated, so the ratio compares like with like.
-                ratios = []
-                for r, b in zip(runs, batches):
-                    common = sorted(set(r.landmark_errors) & set(b.landmark_errors))
-                    if common:
-                        f = np.sqrt(np.mean([r.landmark_errors[i] ** 2 for i in common]))
-                        o = np.sqrt(np.mean([b.landmark_errors[i] ** 2 for i in common]))
-                        ratios.append(f / o)
-                row["ratio_landmark_rmse"] = _mean(ratios)
-            rows[name] = row
         report[scenario] = {
             "seeds": s["seeds"],
-            "filters": rows,
-            "batch": None
-            if not have_batch
-            else {
-                "pos_rmse": _mean(b.pos_rmse for b in batches),
-                "heading_rmse_deg": math.degrees(_mean(b.heading_rmse for b in batches)),
-                "landmark_rmse": _mean(b.landmark_rmse for b in batches),
-                "landmark_median": _mean(b.landmark_median for b in batches),
-                "converged": sum(b.converged for b in batches),
-                "runtime_s": _mean(b.runtime_s for b in batches),
-            },
+            "filters": {name: _filter_row(runs, batches) for name, runs in s["filters"].items()},
+            "batch": _batch_summary(batches) if have_batch else None,
+            "paired": _paired_rows(s["filters"]),
+            "outlier_nees": OUTLIER_NEES,
             "runs": s["filters"],
         }
     return report

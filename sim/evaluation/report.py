@@ -8,39 +8,45 @@ from pathlib import Path
 import numpy as np
 
 ROWS = [
-    # key, label, format
-    ("init_err_median", "landmark error at initialization, median (m)", "{:.2f}"),
-    ("init_err_mean", "landmark error at initialization, mean (m)", "{:.2f}"),
-    ("init_err_pair_median", "  from the selected pair alone, median (m)", "{:.2f}"),
-    ("landmark_rmse", "final landmark RMSE (m)", "{:.2f}"),
-    ("pos_rmse", "vehicle position RMSE (m)", "{:.2f}"),
-    ("ratio_pos_rmse", "  ratio to the batch optimum", "{:.2f}"),
-    ("ratio_landmark_rmse", "landmark RMSE ratio to the batch optimum", "{:.2f}"),
-    ("heading_rmse_deg", "vehicle heading RMSE (deg)", "{:.2f}"),
-    ("final_pos_err", "final position error (m)", "{:.2f}"),
-    ("anees_pose.mean", "vehicle pose ANEES (3 dof), time average", "{:.2f}"),
-    ("anees_pose.fraction_in_band", "  fraction of time inside the 95% band", "{:.0%}"),
-    ("anees_pose.first_above_t", "  first time above the band (s)", "{:.0f}"),
-    ("anees_pos.mean", "vehicle position ANEES (2 dof), time average", "{:.2f}"),
-    ("landmarks_initialized", "landmarks initialized per run", "{:.1f}"),
-    ("time_to_init", "mean time to initialize (s)", "{:.2f}"),
-    ("sightings_to_init", "mean sightings to initialize", "{:.1f}"),
-    ("outliers", "outliers per run (final error > 3 sigma)", "{:.2f}"),
-    ("outlier_fraction", "  as a fraction of initialized", "{:.1%}"),
-    ("rejected", "bearings rejected by the gate per run", "{:.1f}"),
-    ("mean_nis", "mean NIS of landmark bearings (expect 1)", "{:.2f}"),
-    ("runtime_s", "filter run time per run (s)", "{:.2f}"),
+    # key, label, kind, format. Kinds: "d" per-run figure (mean [95% CI] (median)), "p" pooled
+    # over landmarks (the same), "r" ratio of aggregates [CI], "f" pooled fraction [CI].
+    ("init_err", "landmark error at initialization (m)", "p", "{:.2f}"),
+    ("init_err_pair", "  from the selected pair alone (m)", "p", "{:.2f}"),
+    ("landmark_rmse", "final landmark RMSE per run (m), placed landmarks", "d", "{:.2f}"),
+    ("landmarks_unplaced", "  landmarks without the parallax to be placed, per run", "d", "{:.1f}"),
+    ("pos_rmse", "vehicle position RMSE (m)", "d", "{:.2f}"),
+    ("ratio_causal_all", "  ratio to the causal optimum, whole run", "r", "{:.3f}"),
+    ("ratio_causal_lap2", "  ratio to the causal optimum, lap 2", "r", "{:.3f}"),
+    ("ratio_causal_closure", "  ratio to the causal optimum, after the loop closes", "r", "{:.3f}"),
+    ("ratio_smoother", "  ratio to the full smoother", "r", "{:.2f}"),
+    ("ratio_landmark_smoother", "landmark RMSE ratio to the full smoother (landmarks both placed)", "r", "{:.2f}"),
+    ("heading_rmse_deg", "vehicle heading RMSE (deg)", "d", "{:.2f}"),
+    ("final_pos_err", "final position error (m)", "d", "{:.2f}"),
+    ("anees_pose.mean", "vehicle pose ANEES (3 dof), time average", "x", "{:.2f}"),
+    ("anees_pose.fraction_in_band", "  fraction of time inside the 95% band", "x", "{:.0%}"),
+    ("anees_pose.first_above_t", "  first time above the band (s)", "x", "{:.0f}"),
+    ("anees_pos.mean", "vehicle position ANEES (2 dof), time average", "x", "{:.2f}"),
+    ("landmarks_initialized", "landmarks initialized per run", "d", "{:.1f}"),
+    ("conversion", "  inverse depth: features converted to points", "f", "{:.0%}"),
+    ("landmarks_scored", "landmarks scored per run (inverse depth: every feature)", "d", "{:.1f}"),
+    ("time_to_init", "time to initialize (s)", "p", "{:.2f}"),
+    ("sightings_to_init", "sightings to initialize", "p", "{:.1f}"),
+    ("outlier_fraction", "outliers (NEES > {nees:.2f}) among scored landmarks, nominal {nominal:.2%}", "f", "{:.2%}"),
+    ("outlier_fraction.to_nominal", "  as a multiple of the nominal rate", "x", "{:.1f}x"),
+    ("rejected", "bearings rejected by the gate per run", "d", "{:.1f}"),
+    ("mean_nis", "mean NIS of landmark bearings (expect 1)", "d", "{:.2f}"),
+    ("runtime_s", "filter run time per run (s)", "d", "{:.2f}"),
 ]
 
 
 def _get(row: dict, key: str):
     v = row
     for part in key.split("."):
-        v = None if v is None else v.get(part)
+        v = None if not isinstance(v, dict) else v.get(part)
     return v
 
 
-def _fmt(v, fmt) -> str:
+def _num(v, fmt) -> str:
     if v is None:
         return "never"
     if isinstance(v, float) and not math.isfinite(v):
@@ -48,26 +54,126 @@ def _fmt(v, fmt) -> str:
     return fmt.format(v)
 
 
+def _ci_text(ci, fmt) -> str:
+    if ci is None or any(not math.isfinite(c) for c in ci):
+        return ""
+    return " [" + ", ".join(_num(c, fmt) for c in ci) + "]"
+
+
+def cell(v, kind: str, fmt: str) -> str:
+    """One table cell: a figure with its CI (and median for distributions)."""
+    if v is None:
+        return "-" if kind != "x" else "never"
+    if kind == "x":
+        return _num(v, fmt)
+    if kind in ("d", "p"):
+        if v["n"] == 0:
+            return "-"
+        return f"{_num(v['mean'], fmt)}{_ci_text(v['ci'], fmt)} ({_num(v['median'], fmt)})"
+    return f"{_num(v['value'], fmt)}{_ci_text(v['ci'], fmt)}"
+
+
 def markdown_table(scenario: str, data: dict, names: list[str], label: str) -> str:
     lines = [f"### {scenario}, {label} ({len(data['seeds'])} runs)", ""]
+    lines.append("Cells: mean [95% bootstrap CI] (median); ratios and fractions: of the aggregated figures [CI].")
+    lines.append("")
     lines.append("| metric | " + " | ".join(n.split("@")[0] for n in names) + " |")
     lines.append("|---|" + "---|" * len(names))
-    for key, label, fmt in ROWS:
+    for key, text, kind, fmt in ROWS:
         vals = [_get(data["filters"][n], key) for n in names]
-        if all(v is None for v in vals) and key.startswith("ratio"):
+        if all(v is None for v in vals) and (key.startswith(("ratio", "conversion"))):
             continue
-        lines.append(f"| {label} | " + " | ".join(_fmt(v, fmt) for v in vals) + " |")
+        text = text.format(nees=data.get("outlier_nees", 0.0), nominal=_get(data["filters"][names[0]], "outlier_fraction.nominal") or 0.0)
+        lines.append(f"| {text} | " + " | ".join(cell(v, kind, fmt) for v in vals) + " |")
     band = data["filters"][names[0]]["anees_pose"]["band"]
     lines.append("")
     lines.append(f"95% band of the pose ANEES for {len(data['seeds'])} runs: [{band[0]:.3f}, {band[1]:.3f}].")
+    return "\n".join(lines) + "\n"
+
+
+def references_text(scenario: str, data: dict) -> str:
+    """What the full smoother and the causal optimum did on the scenario's runs."""
     b = data["batch"]
-    if b:
+    if not b:
+        return ""
+    d = lambda v, f="{:.2f}": cell(v, "d", f)
+    lines = [
+        f"**References on {scenario}.** Full smoother (every bearing, past and future): "
+        f"{b['ok']}/{b['runs']} solves plausible (chi-square inside its 99.9% interval; chi2/dof {d(b['chi2_dof'], '{:.3f}')}); "
+        f"position RMSE {d(b['pos_rmse'])} m, heading RMSE {d(b['heading_rmse_deg'])} deg, "
+        f"landmark RMSE {d(b['landmark_rmse'])} m over its placed landmarks, "
+        f"{d(b['unplaced'], '{:.1f}')} landmarks per run solved without the parallax to be placed; "
+        f"{d(b['runtime_s'], '{:.1f}')} s per run."
+    ]
+    if b["failures"]:
+        lines.append(f"Failed solves: {'; '.join(sorted(set(b['failures'])))}.")
+    c = b.get("causal")
+    if c:
         lines.append(
-            f"Batch optimum on the same runs: position RMSE {b['pos_rmse']:.2f} m, heading RMSE "
-            f"{b['heading_rmse_deg']:.2f} deg, landmark error median {b['landmark_median']:.2f} m, RMSE "
-            f"{b['landmark_rmse']:.2f} m over every landmark it could place (a few seen at tiny "
-            f"parallax are poor; the ratios above use the landmarks both estimated) "
-            f"({b['converged']}/{len(data['seeds'])} converged, {b['runtime_s']:.1f} s per run)."
+            f"Causal optimum (the batch solution on data up to t, read at t; a prefix every "
+            f"{c['spacing_s']:g} s of data, warm-started, with a second start from the constrained "
+            f"filter's trajectory when it does better): position RMSE at the prefix ends "
+            f"{d(c['pos_rmse']['all'])} m, lap 2 {d(c['pos_rmse']['lap2'])} m, after the loop closes "
+            f"{d(c['pos_rmse']['closure'])} m; {c['solves'] - c['failed']}/{c['solves']} prefix solves "
+            f"plausible, {c['fallback_kept']} kept from the fallback start; {d(c['runtime_s'], '{:.1f}')} s per run. "
+            f"Lap 2 starts at {d(c['lap2_t'], '{:.0f}')} s, the loop closes (a landmark re-seen after "
+            f"60 s unseen) at {d(c['closure_t'], '{:.0f}')} s."
+        )
+        if c["failures"]:
+            lines.append(f"Failed prefix solves (left out of every comparison with it): {'; '.join(c['failures'][:5])}.")
+    return "\n".join(lines) + "\n"
+
+
+def _p(v) -> str:
+    return "-" if v is None or not math.isfinite(v) else (f"{v:.3f}" if v >= 0.001 else f"{v:.1e}")
+
+
+def paired_table(scenario: str, data: dict) -> str:
+    """Constrained against each other initializer on the same runs."""
+    rows = data.get("paired") or {}
+    if not rows:
+        return ""
+    lines = [
+        f"**Paired on {scenario}: constrained against each other initializer, run by run** "
+        "(difference = other - constrained, so positive favours constrained; Wilcoxon signed-rank p).",
+        "",
+        "| other variant | figure | runs won: constrained / other | median difference [95% CI] | p two-sided | p (constrained worse) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for variant, figs in rows.items():
+        name, _, mode = variant.partition("@")
+        label = f"{name} ({mode or 'fej'})"
+        for fig, v in figs.items():
+            ci = v["median_diff_ci"]
+            lines.append(
+                f"| {label} | {fig} | {v['wins_a']} / {v['wins_b']} of {v['n']} | "
+                f"{v['median_diff']:.3f} [{ci[0]:.3f}, {ci[1]:.3f}] | {_p(v['p_two_sided'])} | {_p(v['p_a_worse'])} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def goals_table(report: dict, variant: str = "constrained", rival: str = "inverse-depth") -> str:
+    """The issue's goals for the default filter, scenario by scenario, as measured."""
+    lines = [
+        f"| scenario (runs) | position RMSE / causal optimum: run, lap 2, after closure (goal <= 1.05) | "
+        f"pose ANEES, time average [95% band] (goal: inside) | outliers / nominal (goal <= 2x) | "
+        f"{variant} vs {rival}, position RMSE: won, p (constrained worse) (goal: not worse, >= 30 runs) |",
+        "|---|---|---|---|---|",
+    ]
+    for scenario, data in report.items():
+        row = data["filters"].get(variant)
+        if row is None:
+            continue
+        def r(key):
+            v = row.get(key)
+            return "-" if not v or not math.isfinite(v["value"]) else f"{v['value']:.3f}"
+        a = row["anees_pose"]
+        pr = (data.get("paired") or {}).get(rival, {}).get("pos_rmse")
+        vs = "-" if pr is None else f"{pr['wins_a']}/{pr['n']}, p = {_p(pr['p_a_worse'])}"
+        lines.append(
+            f"| {scenario} ({len(data['seeds'])}) | {r('ratio_causal_all')}, {r('ratio_causal_lap2')}, {r('ratio_causal_closure')} | "
+            f"{a['mean']:.2f} [{a['band'][0]:.2f}, {a['band'][1]:.2f}] | "
+            f"{row['outlier_fraction']['to_nominal']:.1f}x ({row['outlier_fraction']['value']:.2%}) | {vs} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -9,6 +9,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.stats import chi2
 
 from service.estimator.angles import wrap
 from service.estimator.filter import EkfSlam, FilterConfig
@@ -20,8 +21,16 @@ from ..simulate import SimRun
 
 POSE = [0, 3, 4]
 POS = [3, 4]
-#: chi-square(2) at 99.73 % (3 sigma): a final landmark beyond this is an outlier.
-OUTLIER_NEES = 11.829
+#: A final landmark is an outlier when its NEES (2 dof) exceeds chi-square(2) at the two-sided
+#: 3-sigma probability of a 1-D Gaussian, P(|N(0,1)| < 3) = 99.73%: 11.83. A consistent filter
+#: then has NOMINAL_OUTLIER_RATE = 0.27% of its landmarks beyond it. (A Mahalanobis distance
+#: above 3 in 2-D, NEES > 9, would instead be exceeded by exp(-4.5) = 1.11%.)
+NOMINAL_OUTLIER_RATE = float(chi2.sf(9.0, 1))  # P(|N(0,1)| > 3)
+OUTLIER_NEES = float(chi2.isf(NOMINAL_OUTLIER_RATE, 2))
+#: A landmark re-seen after this long unseen closes a loop (the route came back to it).
+REVISIT_GAP = 60.0  # s
+#: Default spacing of the causal optimum's prefix solves (s of data).
+CAUSAL_SPACING = 10.0
 
 
 def filter_config_for(run: SimRun, **overrides) -> FilterConfig:
@@ -49,6 +58,10 @@ class FilterTrace:
     nis: np.ndarray  # NIS of every landmark bearing (fused or not)
     runtime_s: float
     pending: int = 0
+    #: Inverse depth: the features still unconverted at the end, as Cartesian points with their
+    #: linearized covariance (a feature at or behind infinity has none: counted in ``features_unplaced``).
+    features: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    features_unplaced: int = 0
 
 
 def run_filter(run: SimRun, initializer: str, init_params: dict | None = None, **config) -> FilterTrace:
@@ -67,6 +80,13 @@ def run_filter(run: SimRun, initializer: str, init_params: dict | None = None, *
         else:
             seq.add_frame(e)
     runtime = time.perf_counter() - start
+    features, features_unplaced = {}, 0
+    if initializer == "inverse-depth":
+        for p in filt.pending():
+            if p.point is None:
+                features_unplaced += 1
+            else:
+                features[p.source_id] = (np.asarray(p.point, dtype=float), np.asarray(p.cov, dtype=float))
     return FilterTrace(
         name=initializer,
         t=np.array(ts),
@@ -79,6 +99,8 @@ def run_filter(run: SimRun, initializer: str, init_params: dict | None = None, *
         nis=np.array(nis),
         runtime_s=runtime,
         pending=len(filt.pending()),
+        features=features,
+        features_unplaced=features_unplaced,
     )
 
 
@@ -113,9 +135,13 @@ class RunMetrics:
     pos_rmse: float
     heading_rmse: float
     final_pos_err: float
-    landmark_rmse: float
-    landmarks_initialized: int
-    outliers: int
+    landmark_rmse: float  # over the placed landmarks (see ``score_landmarks``)
+    landmarks_initialized: int  # entered the map
+    landmarks_scored: int  # the map plus, for inverse depth, its unconverted features
+    landmarks_unplaced: int  # scored but without the parallax to be placed (left out of the RMSE)
+    landmark_sq_sum: float  # sum of squared errors of the placed landmarks, for pooled figures
+    outliers: int  # scored landmarks beyond OUTLIER_NEES
+    features_started: int  # inverse depth: features created; 0 for the delayed initializers
     init_err: np.ndarray  # per initialized landmark, at the end of its initialization
     init_err_pair: np.ndarray  # the same, from the selected pair alone
     init_parallax: np.ndarray  # rad
@@ -125,19 +151,54 @@ class RunMetrics:
     rejected: int
     fused: int
     runtime_s: float
-    landmark_errors: dict[int, float] = field(default_factory=dict)
+    landmark_errors: dict[int, float] = field(default_factory=dict)  # placed landmarks only
     landmarks: dict = field(default_factory=dict)
     init_counters: dict = field(default_factory=dict)
+    #: Position RMSE at the causal optimum's prefix ends (its solved ones): "all", "lap2", "closure".
+    causal: dict = field(default_factory=dict)
 
 
-def metrics(run: SimRun, tr: FilterTrace) -> RunMetrics:
+def sightings_by_landmark(run: SimRun) -> dict[int, np.ndarray]:
+    """Frame indices at which each landmark was seen."""
+    seen: dict[int, list[int]] = {}
+    for j, f in enumerate(run.frames):
+        for lid, _ in f.obs:
+            seen.setdefault(lid, []).append(j)
+    return {lid: np.array(js) for lid, js in seen.items()}
+
+
+def score_landmarks(run: SimRun, est_xy: np.ndarray, landmarks: dict, seen: dict, sigma: float):
+    """Errors, NEES outliers and placement of estimated landmarks ``{id: (mean, cov)}``.
+
+    The smoother's rule applies: a landmark whose rays, from the estimated positions that saw it to
+    its estimated point, spread over too little parallax (``smoother.placeable``) cannot be placed;
+    it is counted, and left out of the errors. The NEES test covers every landmark handed over.
+    Returns ``(errors of the placed, outliers, unplaced)``.
+    """
+    from service.estimator.smoother import placeable, solved_parallax
+
+    errors, outliers, unplaced = {}, 0, 0
+    for lid, (m, C) in landmarks.items():
+        e = np.asarray(m) - run.landmarks[lid]
+        outliers += int(e @ np.linalg.solve(C, e) > OUTLIER_NEES)
+        if placeable(solved_parallax(est_xy[seen[lid]], m), sigma):
+            errors[lid] = float(np.hypot(*e))
+        else:
+            unplaced += 1
+    return errors, outliers, unplaced
+
+
+def _rms(values) -> float:
+    v = np.asarray(list(values), dtype=float)
+    return float(np.sqrt(np.mean(v**2))) if v.size else math.nan
+
+
+def metrics(run: SimRun, tr: FilterTrace, seen: dict | None = None) -> RunMetrics:
     err = vehicle_errors(run, tr.t, tr.x)
     pos_err = np.hypot(err[:, 3], err[:, 4])
-    lm_err, outliers = {}, 0
-    for lid, (m, C) in tr.landmarks.items():
-        e = m - run.landmarks[lid]
-        lm_err[lid] = float(np.hypot(*e))
-        outliers += int(e @ np.linalg.solve(C, e) > OUTLIER_NEES)
+    seen = sightings_by_landmark(run) if seen is None else seen
+    scored = {**tr.landmarks, **tr.features}
+    lm_err, outliers, unplaced = score_landmarks(run, tr.x[:, 3:5], scored, seen, run.scenario.camera.sigma)
     log = tr.init_log
     truth = run.landmarks
     return RunMetrics(
@@ -150,12 +211,16 @@ def metrics(run: SimRun, tr: FilterTrace) -> RunMetrics:
         nees_pose=_nees(err, tr.P, POSE),
         nees_pos=_nees(err, tr.P, POS),
         sigma=np.sqrt(np.stack([tr.P[:, i, i] for i in POSE], axis=1)),
-        pos_rmse=float(np.sqrt(np.mean(pos_err**2))),
-        heading_rmse=float(np.sqrt(np.mean(err[:, 0] ** 2))),
+        pos_rmse=_rms(pos_err),
+        heading_rmse=_rms(err[:, 0]),
         final_pos_err=float(pos_err[-1]),
-        landmark_rmse=float(np.sqrt(np.mean(np.square(list(lm_err.values()))))) if lm_err else math.nan,
+        landmark_rmse=_rms(lm_err.values()),
         landmarks_initialized=len(tr.landmarks),
+        landmarks_scored=len(scored) + tr.features_unplaced,
+        landmarks_unplaced=unplaced + tr.features_unplaced,
+        landmark_sq_sum=float(np.sum(np.square(list(lm_err.values())))),
         outliers=outliers,
+        features_started=tr.init_counters.get("started", 0),
         init_err=np.array([np.hypot(*(r.point - truth[r.source_id])) for r in log]),
         init_err_pair=np.array([np.hypot(*(r.point_from_pair - truth[r.source_id])) for r in log]),
         init_parallax=np.array([abs(r.parallax) for r in log]),
@@ -171,33 +236,69 @@ def metrics(run: SimRun, tr: FilterTrace) -> RunMetrics:
     )
 
 
+def run_phases(run: SimRun) -> dict[str, float | None]:
+    """When lap 2 starts and when the first loop closes (None if never).
+
+    Lap 2 starts when the vehicle reaches the last waypoint of lap 1 (as ``trajectory.drive``
+    steps through the route). A loop closes at the first frame that sees a landmark unseen for
+    ``REVISIT_GAP`` seconds: the route has come back to it.
+    """
+    from ..world import load_world
+
+    sc = run.scenario
+    lap2 = None
+    if sc.laps >= 2:
+        wp = load_world(sc.world).waypoints[: sc.waypoints_limit]
+        target, r = 0, sc.vehicle.waypoint_radius
+        for t, x, y in zip(run.truth_t.tolist(), run.truth_x[:, 3].tolist(), run.truth_x[:, 4].tolist()):
+            while target < len(wp) and math.hypot(wp[target][0] - x, wp[target][1] - y) < r:
+                target += 1
+            if target == len(wp):
+                lap2 = t
+                break
+    closure, last = None, {}
+    for f in run.frames:
+        for lid, _ in f.obs:
+            if lid in last and f.t - last[lid] >= REVISIT_GAP:
+                closure = f.t
+                break
+            last[lid] = f.t
+        if closure is not None:
+            break
+    return {"lap2": lap2, "closure": closure}
+
+
 @dataclass
 class BatchMetrics:
+    """The full smoother and the causal optimum on one run."""
+
     pos_rmse: float
     heading_rmse: float
-    landmark_rmse: float
+    landmark_rmse: float  # over its placed landmarks
     landmark_median: float
     landmark_errors: dict[int, float]
     converged: bool
+    ok: bool  # converged with a plausible chi-square: only then does the run count
+    failure: str
+    chi2_dof: float
+    unplaced: int
     iterations: int
     runtime_s: float
+    #: Causal optimum: position RMSE at its solved prefix ends ("all", "lap2", "closure"), and
+    #: how its solves went.
+    causal: dict = field(default_factory=dict)
 
 
 def run_batch(run: SimRun, initial: FilterTrace) -> BatchMetrics:
     """The smoothing solution on the same data, started from a filter's estimate."""
     from service.estimator.smoother import smooth
 
-    cfg = filter_config_for(run)
     start = time.perf_counter()
-    x0 = np.array(cfg.x0)
+    x0 = np.array(filter_config_for(run).x0)
     res = smooth(
         run.imu,
         run.frames,
-        t0=0.0,
-        x0=x0,
-        P0=np.diag(np.square(cfg.P0_sigma)),
-        imu_density=np.array(cfg.imu_density),
-        sigma_bearing=cfg.sigma_bearing,
+        **_smoother_args(run),
         initial_states=np.vstack([x0, initial.x]),
         initial_landmarks={k: m for k, (m, _) in initial.landmarks.items()},
         max_iterations=100,
@@ -207,15 +308,77 @@ def run_batch(run: SimRun, initial: FilterTrace) -> BatchMetrics:
     pos_err = np.hypot(err[:, 3], err[:, 4])
     lm_err = {lid: float(np.hypot(*(p - run.landmarks[lid]))) for lid, p in res.landmarks.items()}
     return BatchMetrics(
-        pos_rmse=float(np.sqrt(np.mean(pos_err**2))),
-        heading_rmse=float(np.sqrt(np.mean(err[:, 0] ** 2))),
-        landmark_rmse=float(np.sqrt(np.mean(np.square(list(lm_err.values()))))) if lm_err else math.nan,
+        pos_rmse=_rms(pos_err),
+        heading_rmse=_rms(err[:, 0]),
+        landmark_rmse=_rms(lm_err.values()),
         landmark_median=float(np.median(list(lm_err.values()))) if lm_err else math.nan,
         landmark_errors=lm_err,
         converged=bool(res.converged),
+        ok=bool(res.ok),
+        failure=res.failure,
+        chi2_dof=res.cost / max(res.dof, 1),
+        unplaced=len(res.unplaced),
         iterations=int(res.iterations),
         runtime_s=runtime,
     )
+
+
+def _smoother_args(run: SimRun) -> dict:
+    cfg = filter_config_for(run)
+    return dict(
+        t0=0.0,
+        x0=np.array(cfg.x0),
+        P0=np.diag(np.square(cfg.P0_sigma)),
+        imu_density=np.array(cfg.imu_density),
+        sigma_bearing=cfg.sigma_bearing,
+    )
+
+
+def prefix_ends(run: SimRun, spacing: float) -> np.ndarray:
+    """Frame counts of the prefixes: one every ``spacing`` seconds of data, and the whole run."""
+    ft = np.array([f.t for f in run.frames])
+    ends = np.searchsorted(ft, np.arange(spacing, ft[-1], spacing), side="right")
+    return np.unique(np.concatenate([ends[ends >= 2], [len(ft)]]))
+
+
+def _phase_masks(t: np.ndarray, phases: dict) -> dict[str, np.ndarray]:
+    masks = {"all": np.ones(len(t), bool)}
+    for name, start in phases.items():
+        masks[name] = t >= start if start is not None else np.zeros(len(t), bool)
+    return masks
+
+
+def run_causal(run: SimRun, fallback: FilterTrace, spacing: float, phases: dict):
+    """The causal optimum: smoothing on prefixes every ``spacing`` s, read at each prefix's end.
+
+    Returns ``(summary, ends, solved)``: its position RMSE over the solved prefix ends (overall and
+    per phase), the prefix ends, and which of them solved plausibly (the others are left out of
+    every comparison with it).
+    """
+    from service.estimator.smoother import smooth_prefixes
+
+    ends = prefix_ends(run, spacing)
+    x0 = np.array(filter_config_for(run).x0)
+    start = time.perf_counter()
+    sols = smooth_prefixes(run.imu, run.frames, ends, **_smoother_args(run),
+                           fallback_states=np.vstack([x0, fallback.x]), max_iterations=50)
+    runtime = time.perf_counter() - start
+    t = np.array([s.t for s in sols])
+    err = vehicle_errors(run, t, np.array([s.state for s in sols]))
+    pos_err = np.hypot(err[:, 3], err[:, 4])
+    solved = np.array([s.ok for s in sols])
+    masks = _phase_masks(t, phases)
+    summary = {name: _rms(pos_err[m & solved]) for name, m in masks.items()}
+    summary.update(
+        spacing_s=spacing,
+        solves=len(sols),
+        failed=int(np.count_nonzero(~solved)),
+        failures=sorted({s.failure for s in sols if not s.ok}),
+        fallback_kept=sum(s.start == "fallback" for s in sols),
+        runtime_s=runtime,
+        **{f"{name}_t": start_t for name, start_t in phases.items()},
+    )
+    return summary, ends, solved, masks
 
 
 def split_variant(variant: str) -> tuple[str, str]:
@@ -224,10 +387,13 @@ def split_variant(variant: str) -> tuple[str, str]:
     return name, mode or "fej"
 
 
-def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_series: bool = True):
-    """All filters (and the batch optimum) on one simulated run: ``(metrics by variant, batch)``.
+def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_series: bool = True,
+                 causal_spacing: float | None = CAUSAL_SPACING):
+    """All filters (and the references) on one simulated run: ``(metrics by variant, batch)``.
 
     A variant is an initializer name, with ``@standard`` for textbook Jacobians (FEJ otherwise).
+    With ``batch``, the full smoother runs, and the causal optimum too unless ``causal_spacing``
+    is None; each filter's position RMSE is then also taken at the causal optimum's prefix ends.
     """
     from ..simulate import simulate
 
@@ -236,11 +402,20 @@ def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_ser
     for variant in initializers:
         name, mode = split_variant(variant)
         traces[variant] = run_filter(run, name, jacobians=mode)
-    out = {name: metrics(run, tr) for name, tr in traces.items()}
+    seen = sightings_by_landmark(run)
+    out = {name: metrics(run, tr, seen) for name, tr in traces.items()}
     batch_metrics = None
     if batch:
         start_from = traces.get("constrained") or next(iter(traces.values()))  # a good start
         batch_metrics = run_batch(run, start_from)
+        if causal_spacing:
+            summary, ends, solved, masks = run_causal(run, start_from, causal_spacing, run_phases(run))
+            batch_metrics.causal = summary
+            t_end = np.array([run.frames[k - 1].t for k in ends])
+            for m in out.values():
+                # The filter's estimate after the prefix's last frame.
+                idx = np.minimum(np.searchsorted(m.t, t_end - 1e-9), len(m.t) - 1)
+                m.causal = {name: _rms(m.pos_err[idx][mask & solved]) for name, mask in masks.items()}
     if not keep_series:
         for m in out.values():
             m.landmarks = {}
