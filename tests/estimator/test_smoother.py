@@ -6,7 +6,7 @@ import pytest
 
 from service.estimator import bearing, vehicle
 from service.estimator.angles import wrap
-from service.estimator.smoother import build_problem, smooth, triangulate
+from service.estimator.smoother import build_problem, placeable, smooth, smooth_prefixes, solved_parallax, triangulate
 from service.samples import BearingFrame, ImuSample
 
 from .numdiff import jacobian
@@ -193,3 +193,60 @@ def bad_inputs():
 def test_bad_input_raises(what, imu, frames, kw):
     with pytest.raises(ValueError, match=what):
         smooth(imu, frames, **kw)
+
+
+def test_an_implausible_chi_square_is_a_failed_solve():
+    d = simulate(1, duration=20.0)
+    good = run(d)
+    assert good.ok and good.failure == "" and good.chi2_bounds[0] < good.dof < good.chi2_bounds[1]
+    # Claiming bearings 3x better than they are: the optimizer still stops ("converged"), but
+    # the chi-square is ~9 dof, so the solve does not count.
+    bad = run(d, sigma_bearing=SIGMA / 3.0)
+    assert bad.converged and not bad.plausible and not bad.ok
+    assert "chi2/dof" in bad.failure
+
+
+def test_a_landmark_without_solved_parallax_is_not_placed():
+    d = simulate(1, duration=20.0)
+    far = np.array([3000.0, 500.0])  # seen from a 15 m circle: about 0.6 deg of parallax at most
+    frames = []
+    for f, x in zip(d["frames"], d["truth"][1:]):
+        z = bearing.predict(x[list(vehicle.POSE)], far, f.pan, jacobians=False)
+        frames.append(BearingFrame(f.t, f.pan, f.obs + ((77, z),)))
+    res = smooth(d["imu"], frames, t0=0.0, x0=d["x0"], P0=P0, imu_density=DENSITY, sigma_bearing=SIGMA)
+    assert 77 not in res.landmarks and "solved parallax" in res.unplaced[77]
+    assert res.landmarks.keys() == run(d).landmarks.keys()  # the others are placed as before
+
+
+def test_solved_parallax_and_placeable():
+    cams = np.array([[0.0, 0.0], [10.0, 0.0], [5.0, 0.0]])
+    point = np.array([5.0, 5.0])
+    assert solved_parallax(cams, point) == pytest.approx(math.pi / 2)
+    assert placeable(math.radians(3.1), math.radians(1.0))
+    assert not placeable(math.radians(2.9), math.radians(1.0))
+    assert not placeable(math.radians(0.4), math.radians(0.01))  # MIN_PARALLAX floors it
+
+
+def test_prefix_solutions_are_causal_and_match_a_solve_on_the_prefix():
+    d = simulate(3, duration=30.0)
+    args = dict(t0=0.0, x0=d["x0"], P0=P0, imu_density=DENSITY, sigma_bearing=SIGMA)
+    ends = [25, 75, len(d["frames"])]
+    sols = smooth_prefixes(d["imu"], d["frames"], ends, **args, fallback_states=d["truth"])
+    assert [s.frames for s in sols] == ends and all(s.ok for s in sols)
+    for s, k in zip(sols, ends):
+        # The same prefix solved from scratch, with no data after its last frame at all.
+        t_end = d["frames"][k - 1].t
+        imu = [u for u in d["imu"] if u.t <= t_end + 0.011]
+        ref = smooth(imu, d["frames"][:k], **args, max_iterations=100)
+        assert s.t == pytest.approx(t_end)
+        assert s.cost == pytest.approx(ref.cost, rel=1e-4)
+        assert np.abs(s.state[3:5] - ref.states[-1][3:5]).max() < 1e-3
+        assert s.start in ("warm", "fallback")
+
+
+def test_prefix_ends_must_increase_within_the_run():
+    d = simulate(3, duration=5.0)
+    args = dict(t0=0.0, x0=d["x0"], P0=P0, imu_density=DENSITY, sigma_bearing=SIGMA)
+    for ends in ([5, 5], [0, 3], [3, len(d["frames"]) + 1]):
+        with pytest.raises(ValueError, match="ends"):
+            smooth_prefixes(d["imu"], d["frames"], ends, **args)
