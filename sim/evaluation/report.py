@@ -144,6 +144,8 @@ def paired_table(scenario: str, data: dict) -> str:
         name, _, mode = variant.partition("@")
         label = f"{name} ({mode or 'fej'})"
         for fig, v in figs.items():
+            if v["n"] == 0:  # e.g. lap 2 on a one-lap scenario
+                continue
             ci = v["median_diff_ci"]
             lines.append(
                 f"| {label} | {fig} | {v['wins_a']} / {v['wins_b']} of {v['n']} | "
