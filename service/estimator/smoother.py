@@ -304,9 +304,13 @@ class SmootherProblem:
         dx, dy = lms[:, 0] - Xk[:, vehicle.X], lms[:, 1] - Xk[:, vehicle.Y]
         h = wrap(np.arctan2(dy, dx) - Xk[:, vehicle.PSI] - self._b_pan)
         r_b = self._b_w * wrap(self._b_z - h)
-        r = np.concatenate([r_prior, r_imu, r_b])
+        q = dx * dx + dy * dy
+        degenerate = q < 1e-18  # a landmark on a camera: its bearing is undefined there
         if not jacobian:
-            return r
+            # Such a point is no solution: the optimizer rejects a step that lands on one.
+            r_b[degenerate] = math.inf
+            return np.concatenate([r_prior, r_imu, r_b])
+        r = np.concatenate([r_prior, r_imu, r_b])
         K = len(T)
         Rt = np.empty((K, 2, 2))
         Rt[:, 0, 0], Rt[:, 0, 1], Rt[:, 1, 0], Rt[:, 1, 1] = c, s, -s, c
@@ -320,8 +324,7 @@ class SmootherProblem:
         R_xi[:, 3:5, 3:5], R_xj[:, 3:5, 3:5] = -Rt, Rt
         imu_vals = np.concatenate([self._W @ R_xi, self._W @ R_xj], axis=2).ravel()
         # r = w wrap(z - h): dr = -w dh, with dh/d[psi, x, y, xl, yl] = [-1, dy/q, -dx/q, -dy/q, dx/q].
-        q = dx * dx + dy * dy
-        if np.any(q < 1e-18):
+        if np.any(degenerate):
             raise ValueError("bearing undefined: a landmark coincides with a camera")
         B = np.column_stack([-np.ones_like(q), dy / q, -dx / q, -dy / q, dx / q])
         b_vals = -(self._b_w[:, None] * B).ravel()
@@ -629,6 +632,8 @@ class PrefixSolution:
     failure: str
     iterations: int
     start: str  # "warm" (the previous prefix's solution) or "fallback" (the given trajectory)
+    #: The whole solution, kept for the last prefix only (on the whole run it is a full smoother).
+    result: SmootherResult | None = None
 
 
 def smooth_prefixes(
@@ -681,4 +686,5 @@ def smooth_prefixes(
         out.append(PrefixSolution(k, float(res.times[-1]), res.states[-1].copy(), res.cost, res.dof,
                                   res.ok, res.failure, res.iterations, start))
         prev, prev_k = res, k
+    out[-1].result = prev
     return out

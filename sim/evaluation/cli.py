@@ -32,7 +32,11 @@ outlier test. Outliers: final landmark NEES above chi-square(2) at 99.73% (11.83
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", type=int, default=50, help="Monte Carlo runs (seeds) per scenario")
     p.add_argument("--seed0", type=int, default=0, help="first seed; runs use seed0..seed0+runs-1")
-    p.add_argument("--scenarios", default="webmap,densemap", help="comma-separated scenario names, or 'all'")
+    p.add_argument(
+        "--scenarios",
+        default="webmap,densemap",
+        help="comma-separated scenario names, or 'all'; 'name:N' runs that scenario N times instead of --runs",
+    )
     from service.estimator.initializers import NAMES
 
     p.add_argument("--initializers", default=",".join(NAMES))
@@ -74,7 +78,14 @@ def main(args: argparse.Namespace, command: str) -> int:
         if m not in ("fej", "standard"):
             raise SystemExit(f"unknown --jacobians {m!r}: choose fej, standard")
     variants = tuple(n if m == "fej" else f"{n}@{m}" for m in modes for n in inits)
-    scenarios = list_scenarios() if args.scenarios == "all" else [s for s in args.scenarios.split(",") if s]
+    specs = [s.partition(":") for s in (list_scenarios() if args.scenarios == "all" else args.scenarios.split(",")) if s]
+    try:
+        runs = {name: int(n) if n else args.runs for name, _, n in specs}
+    except ValueError:
+        raise SystemExit(f"--scenarios: expected name or name:N, got {args.scenarios!r}") from None
+    if min(runs.values()) < 1:
+        raise SystemExit("--scenarios: runs must be >= 1")
+    scenarios = list(runs)
     spacing = CAUSAL_SPACING if args.causal_spacing is None else args.causal_spacing
     if spacing < 0:
         raise SystemExit("--causal-spacing must be >= 0")
@@ -83,7 +94,7 @@ def main(args: argparse.Namespace, command: str) -> int:
     jobs = [
         Job(s, seed, variants, not args.no_batch, spacing or None)
         for s in scenarios
-        for seed in range(args.seed0, args.seed0 + args.runs)
+        for seed in range(args.seed0, args.seed0 + runs[s])
     ]
     start = time.time()
     results = run_jobs(jobs, args.jobs, progress=not args.quiet)
@@ -94,7 +105,7 @@ def main(args: argparse.Namespace, command: str) -> int:
     out.mkdir(parents=True, exist_ok=True)
     meta = {
         "command": command,
-        "runs": args.runs,
+        "runs": runs,
         "seed0": args.seed0,
         "variants": variants,
         "elapsed_s": round(elapsed, 1),
@@ -109,7 +120,7 @@ def main(args: argparse.Namespace, command: str) -> int:
             date=time.strftime("%Y-%m-%d"),
             elapsed=elapsed,
             machine=f"{platform.machine()}, {args.jobs} worker(s)",
-            runs=args.runs,
+            runs=", ".join(f"{s} {n}" for s, n in runs.items()),
         ),
         "## Goals (issue 10), default filter (constrained, FEJ)\n",
         goals_table(report),

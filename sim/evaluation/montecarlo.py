@@ -243,6 +243,7 @@ def _batch_summary(batches: list[BatchMetrics]) -> dict:
         "runs": len(batches),
         "ok": len(ok),
         "failures": [b.failure for b in batches if not b.ok],
+        "from_causal": sum(b.start != "filter" for b in batches),
         "chi2_dof": describe(b.chi2_dof for b in batches),
         "pos_rmse": describe(b.pos_rmse for b in ok),
         "heading_rmse_deg": describe(math.degrees(b.heading_rmse) for b in ok),

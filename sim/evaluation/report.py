@@ -103,7 +103,8 @@ def references_text(scenario: str, data: dict) -> str:
         f"position RMSE {d(b['pos_rmse'])} m, heading RMSE {d(b['heading_rmse_deg'])} deg, "
         f"landmark RMSE {d(b['landmark_rmse'])} m over its placed landmarks, "
         f"{d(b['unplaced'], '{:.1f}')} landmarks per run solved without the parallax to be placed; "
-        f"{d(b['runtime_s'], '{:.1f}')} s per run."
+        f"{d(b['runtime_s'], '{:.1f}')} s per run; started from the constrained filter's estimate, "
+        f"and in {b['from_causal']} run(s) the causal optimum's solution on the whole run had the lower cost and was kept."
     ]
     if b["failures"]:
         lines.append(f"Failed solves: {'; '.join(sorted(set(b['failures'])))}.")

@@ -284,13 +284,16 @@ class BatchMetrics:
     unplaced: int
     iterations: int
     runtime_s: float
+    start: str = "filter"  # which start gave the kept solution
     #: Causal optimum: position RMSE at its solved prefix ends ("all", "lap2", "closure"), and
     #: how its solves went.
     causal: dict = field(default_factory=dict)
 
 
-def run_batch(run: SimRun, initial: FilterTrace) -> BatchMetrics:
-    """The smoothing solution on the same data, started from a filter's estimate."""
+def run_batch(run: SimRun, initial: FilterTrace, alternative=None) -> BatchMetrics:
+    """The smoothing solution on the same data, started from a filter's estimate. ``alternative``
+    (a ``SmootherResult`` on the whole run, e.g. the causal optimum's last prefix) is kept
+    instead when its cost is lower: both minimize the same function."""
     from service.estimator.smoother import smooth
 
     start = time.perf_counter()
@@ -304,6 +307,9 @@ def run_batch(run: SimRun, initial: FilterTrace) -> BatchMetrics:
         max_iterations=100,
     )
     runtime = time.perf_counter() - start
+    start_kept = "filter"
+    if alternative is not None and alternative.cost < res.cost:
+        res, start_kept = alternative, "causal optimum's last prefix"
     err = vehicle_errors(run, res.times[1:], res.states[1:])
     pos_err = np.hypot(err[:, 3], err[:, 4])
     lm_err = {lid: float(np.hypot(*(p - run.landmarks[lid]))) for lid, p in res.landmarks.items()}
@@ -320,6 +326,7 @@ def run_batch(run: SimRun, initial: FilterTrace) -> BatchMetrics:
         unplaced=len(res.unplaced),
         iterations=int(res.iterations),
         runtime_s=runtime,
+        start=start_kept,
     )
 
 
@@ -351,9 +358,9 @@ def _phase_masks(t: np.ndarray, phases: dict) -> dict[str, np.ndarray]:
 def run_causal(run: SimRun, fallback: FilterTrace, spacing: float, phases: dict):
     """The causal optimum: smoothing on prefixes every ``spacing`` s, read at each prefix's end.
 
-    Returns ``(summary, ends, solved)``: its position RMSE over the solved prefix ends (overall and
-    per phase), the prefix ends, and which of them solved plausibly (the others are left out of
-    every comparison with it).
+    Returns ``(summary, ends, solved, masks, last)``: its position RMSE over the solved prefix ends
+    (overall and per phase), the prefix ends, which of them solved plausibly (the others are left
+    out of every comparison with it), the phase masks, and the last prefix's whole solution.
     """
     from service.estimator.smoother import smooth_prefixes
 
@@ -378,7 +385,7 @@ def run_causal(run: SimRun, fallback: FilterTrace, spacing: float, phases: dict)
         runtime_s=runtime,
         **{f"{name}_t": start_t for name, start_t in phases.items()},
     )
-    return summary, ends, solved, masks
+    return summary, ends, solved, masks, sols[-1].result
 
 
 def split_variant(variant: str) -> tuple[str, str]:
@@ -407,9 +414,12 @@ def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_ser
     batch_metrics = None
     if batch:
         start_from = traces.get("constrained") or next(iter(traces.values()))  # a good start
-        batch_metrics = run_batch(run, start_from)
+        causal = None
         if causal_spacing:
-            summary, ends, solved, masks = run_causal(run, start_from, causal_spacing, run_phases(run))
+            causal = run_causal(run, start_from, causal_spacing, run_phases(run))
+        batch_metrics = run_batch(run, start_from, causal[-1] if causal else None)
+        if causal:
+            summary, ends, solved, masks, _ = causal
             batch_metrics.causal = summary
             t_end = np.array([run.frames[k - 1].t for k in ends])
             for m in out.values():
