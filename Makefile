@@ -22,9 +22,11 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/bslam demo
 
-# The committed Monte Carlo results (docs/results.md): 50 runs per scenario, 20-35 min on 2 cores.
+# The Monte Carlo results (docs/results.md, results.json, figures/): every shipped scenario, 30 runs
+# each, all eight filter variants, the full smoother and the causal optimum. Long: see
+# docs/evaluation.md for its measured cost and for the smaller command the committed figures came from.
 results: $(STAMP)
-	$(BIN)/bslam eval --runs 50 --scenarios webmap,densemap --out docs
+	$(BIN)/bslam eval --runs 30 --scenarios all --out docs
 
 # Fuzz every decoder and the engine (docs/fuzz-results.md): 1e6 wire-decoder cases, 1e6 engine
 # records, MAVLink, configuration, recordings, checkpoints, and atheris when it is installed.

@@ -53,6 +53,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="seconds of data between the causal optimum's prefix solves (default 10); 0 skips it",
     )
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
+    p.add_argument(
+        "--cache",
+        default=None,
+        help="folder keeping each finished run, so a stopped evaluation resumes where it was "
+        "(empty it after changing the code)",
+    )
     p.add_argument("--out", default="docs", help="folder for results.md, results.json, figures/")
     p.add_argument("--name", default="results", help="base name of the .md and .json files")
     p.add_argument("--no-plots", action="store_true")
@@ -92,7 +98,7 @@ def main(args: argparse.Namespace, command: str) -> int:
     for s in scenarios:
         load_scenario(s)  # fail now, with the scenario's own message
     jobs = [
-        Job(s, seed, variants, not args.no_batch, spacing or None)
+        Job(s, seed, variants, not args.no_batch, spacing or None, args.cache)
         for s in scenarios
         for seed in range(args.seed0, args.seed0 + runs[s])
     ]

@@ -11,10 +11,13 @@ share its trajectory error.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import multiprocessing as mp
 import os
+import pickle
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.stats import chi2, wilcoxon
@@ -37,12 +40,33 @@ class Job:
     initializers: tuple[str, ...]
     batch: bool
     causal_spacing: float | None = CAUSAL_SPACING
+    #: Folder of finished runs: a job found there is loaded instead of run, so a long evaluation
+    #: can be stopped and resumed, or run scenario by scenario and reported at once. The key is the
+    #: job, not the code: empty the folder after changing the estimator or the evaluation.
+    cache: str | None = None
+
+    def cache_path(self) -> Path | None:
+        if self.cache is None:
+            return None
+        key = repr((self.initializers, self.batch, self.causal_spacing)).encode()
+        return Path(self.cache) / f"{self.scenario}-{self.seed}-{hashlib.sha256(key).hexdigest()[:12]}.pkl"
 
 
 def _work(job: Job):
+    path = job.cache_path()
+    if path is not None and path.is_file():
+        with path.open("rb") as f:
+            return pickle.load(f)
     metrics, batch = evaluate_run(job.scenario, job.seed, job.initializers, batch=job.batch,
                                   causal_spacing=job.causal_spacing)
-    return job.scenario, job.seed, metrics, batch
+    result = job.scenario, job.seed, metrics, batch
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        with tmp.open("wb") as f:
+            pickle.dump(result, f)
+        tmp.replace(path)
+    return result
 
 
 def run_jobs(jobs: list[Job], workers: int, progress: bool = True):

@@ -110,3 +110,17 @@ def test_a_short_evaluation_end_to_end(short_runs):
     text = markdown_table("webmap_short", data, ["constrained", "inverse-depth"], "FEJ")
     text += references_text("webmap_short", data) + paired_table("webmap_short", data) + goals_table(report)
     assert "ratio to the causal optimum" in text and "nominal 0.27%" in text and "nan" not in text.replace("-", "")
+
+
+def test_a_cached_run_is_loaded_instead_of_rerun(tmp_path, short_runs, monkeypatch):
+    job = mc.Job("webmap_track", 0, ("constrained",), True, 10.0, str(tmp_path))
+    stored = short_runs[0]
+    path = job.cache_path()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    import pickle
+
+    path.write_bytes(pickle.dumps(stored))
+    monkeypatch.setattr(mc, "evaluate_run", lambda *a, **k: pytest.fail("a cached run was recomputed"))
+    assert mc._work(job)[1] == stored[1]
+    other = mc.Job("webmap_track", 0, ("constrained",), True, 20.0, str(tmp_path))
+    assert other.cache_path() != path  # another spacing is another run
