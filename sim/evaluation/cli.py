@@ -102,6 +102,7 @@ def main(args: argparse.Namespace, command: str) -> int:
         for s in scenarios
         for seed in range(args.seed0, args.seed0 + runs[s])
     ]
+    cached = sum(1 for j in jobs if j.cache_path() is not None and j.cache_path().is_file())
     start = time.time()
     results = run_jobs(jobs, args.jobs, progress=not args.quiet)
     elapsed = time.time() - start
@@ -115,6 +116,7 @@ def main(args: argparse.Namespace, command: str) -> int:
         "seed0": args.seed0,
         "variants": variants,
         "elapsed_s": round(elapsed, 1),
+        "runs_from_cache": cached,
         "causal_spacing_s": spacing or None,
         "python": platform.python_version(),
     }
@@ -125,7 +127,8 @@ def main(args: argparse.Namespace, command: str) -> int:
             command=command,
             date=time.strftime("%Y-%m-%d"),
             elapsed=elapsed,
-            machine=f"{platform.machine()}, {args.jobs} worker(s)",
+            machine=f"{platform.machine()}, {args.jobs} worker(s)"
+            + (f"; {cached} of {len(jobs)} runs loaded from the cache, computed earlier" if cached else ""),
             runs=", ".join(f"{s} {n}" for s, n in runs.items()),
         ),
         "## Goals (issue 10), default filter (constrained, FEJ)\n",

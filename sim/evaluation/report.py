@@ -27,7 +27,7 @@ ROWS = [
     ("anees_pose.first_above_t", "  first time above the band (s)", "x", "{:.0f}"),
     ("anees_pos.mean", "vehicle position ANEES (2 dof), time average", "x", "{:.2f}"),
     ("landmarks_initialized", "landmarks initialized per run", "d", "{:.1f}"),
-    ("conversion", "  inverse depth: features converted to points", "f", "{:.0%}"),
+    ("conversion", "  of the candidates started (inverse depth: features converted to points)", "f", "{:.0%}"),
     ("landmarks_scored", "landmarks scored per run (inverse depth: every feature)", "d", "{:.1f}"),
     ("time_to_init", "time to initialize (s)", "p", "{:.2f}"),
     ("sightings_to_init", "sightings to initialize", "p", "{:.1f}"),

@@ -141,7 +141,7 @@ class RunMetrics:
     landmarks_unplaced: int  # scored but without the parallax to be placed (left out of the RMSE)
     landmark_sq_sum: float  # sum of squared errors of the placed landmarks, for pooled figures
     outliers: int  # scored landmarks beyond OUTLIER_NEES
-    features_started: int  # inverse depth: features created; 0 for the delayed initializers
+    features_started: int  # candidates started (inverse depth: features created)
     init_err: np.ndarray  # per initialized landmark, at the end of its initialization
     init_err_pair: np.ndarray  # the same, from the selected pair alone
     init_parallax: np.ndarray  # rad
