@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
+from .buildinfo import package_version
+
 FORMAT = "bslam-checkpoint"
 VERSION = 1
 #: Block kinds and their sizes, as the state and the initializers name them:
@@ -40,15 +42,6 @@ _COUNT_REPR = re.compile(r"^count\((-?\d+)\)$")
 
 class CheckpointError(ValueError):
     """A checkpoint cannot be written or is not a valid, compatible checkpoint (says why)."""
-
-
-def package_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("bearing-slam")
-    except Exception:  # not installed (a source tree): still a valid checkpoint
-        return "unknown"
 
 
 # --- encoding --------------------------------------------------------------------------------
@@ -489,9 +482,9 @@ def _build(body: dict, cfg):
     filt._prior_xv = prior
     from .estimator.state import StateError
 
-    for key in orphans:
+    for key in orphans:  # only a delayed initializer has clones (checked above)
         st.remove(key)
-        ini._n_clones -= 1
+        ini._n_clones -= 1  # type: ignore[attr-defined]
     if orphans:
         filt.counters["checkpoint_orphan_clones_dropped"] += len(orphans)
     try:
