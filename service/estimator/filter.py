@@ -153,36 +153,48 @@ class EkfSlam:
             raise SampleError(f"no update model for a {type(sample).__name__}")
         if self.t is None or abs(sample.t - self.t) > TIME_TOLERANCE:
             raise TimeError(f"{type(sample).__name__} at {sample.t} but the filter is at {self.t}: predict to it first")
-        saved = self._save()
+        saved = self._save(with_state=False)
+        self.state.begin()
         try:
             if self.fej and self._prior_xv is None:
                 self._prior_xv = self.state.x[:N_VEHICLE].copy()
             result = FrameResult(sample.t, model.update(self, sample), sample)
             self.state.check_health()
         except NUMERICAL_ERRORS as e:
+            self.state.rollback()
             self._restore(saved)
             self.counters["frames_rolled_back"] += 1
             raise StateError(f"{type(sample).__name__} at {sample.t} rolled back: {e}") from None
+        except BaseException:
+            # Not a numerical fault (a bug): still never leave the state half-updated.
+            self.state.rollback()
+            self._restore(saved)
+            raise
+        self.state.commit()
         self.counters["frames"] += 1
         return result
 
-    def _save(self):
-        return (self.state.snapshot(), copy.deepcopy(self.initializer), dict(self.landmarks),
-                len(self.init_log), None if self._prior_xv is None else self._prior_xv.copy(),
-                Counter(self.counters))
+    def _save(self, with_state: bool = True, reuse=None):
+        """What an update changes; the state itself only if ``with_state`` (a frame uses the
+        state's own transaction instead of a copy of the covariance)."""
+        return (self.state.snapshot(reuse) if with_state else None, copy.deepcopy(self.initializer),
+                dict(self.landmarks), len(self.init_log),
+                None if self._prior_xv is None else self._prior_xv.copy(), Counter(self.counters))
 
     def _restore(self, saved) -> None:
         snap, initializer, landmarks, n_log, prior, counters = saved
-        self.state.restore(snap)
+        if snap is not None:
+            self.state.restore(snap)
         self.initializer = initializer
         self.landmarks = landmarks
         del self.init_log[n_log:]
         self._prior_xv = prior
         self.counters = counters
 
-    def snapshot(self):
-        """Everything an update changes, to go back to with ``restore`` (a known-good point)."""
-        return (self.t, self._save())
+    def snapshot(self, reuse=None):
+        """Everything an update changes, to go back to with ``restore`` (a known-good point).
+        ``reuse``: an older snapshot whose storage is overwritten (it is invalid afterwards)."""
+        return (self.t, self._save(reuse=None if reuse is None else reuse[1][0]))
 
     def restore(self, snap) -> None:
         self.t, saved = snap[0], snap[1]
@@ -216,8 +228,8 @@ class EkfSlam:
             pose = st.x[list(POSE)]
             pose_lin = self._prior_xv[list(POSE)] if self.fej and self._prior_xv is not None else pose
         else:
-            blk = st.block(clone_key)
-            pose_idx = tuple(blk.indices)
+            o = st.block(clone_key).offset
+            pose_idx = (o, o + 1, o + 2)
             pose = st.mean(clone_key)
             pose_lin = st.first_estimate(clone_key) if self.fej else pose
         lm_off = st.block(lm_key).offset
