@@ -27,9 +27,11 @@ lint: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/bslam demo
 
-# The committed Monte Carlo results (docs/results.md): 50 runs per scenario, 20-35 min on 2 cores.
+# The Monte Carlo results (docs/results.md, results.json, figures/): every shipped scenario, 30 runs
+# each, all eight filter variants, the full smoother and the causal optimum. Long: see
+# docs/evaluation.md for its measured cost and for the smaller command the committed figures came from.
 results: $(STAMP)
-	$(BIN)/bslam eval --runs 50 --scenarios webmap,densemap --out docs
+	$(BIN)/bslam eval --runs 30 --scenarios all --out docs
 
 # Fuzz every decoder and the engine (docs/fuzz-results.md): 1e6 wire-decoder cases, 1e6 engine
 # records, MAVLink, configuration, recordings, checkpoints, and atheris when it is installed.
@@ -43,6 +45,13 @@ soak: $(STAMP)
 	mkdir -p out/soak
 	$(BIN)/python bench/soak_checkpoint.py --cycles 100 --json docs/soak-checkpoint.json
 	$(BIN)/python bench/soak_load.py --seconds 30 --out docs/soak-load.json
+
+# The benchmark suite (docs/benchmarks.md, docs/benchmarks.json, docs/figures/bench_*.png): kernels
+# against filterpy and the floors, the service through zenoh, latency, memory, accuracy per CPU
+# second. ~10-15 minutes; LONG=600 gives the issue's 10-minute memory run (default 120 s).
+LONG ?= 120
+bench: $(STAMP)
+	$(BIN)/python bench/benchmarks.py --long-seconds $(LONG)
 
 # The golden replay summary (docs/recording.md): regenerate after an intended change to the numbers.
 golden: $(STAMP)

@@ -47,5 +47,5 @@ class BearingUpdate:
                     left.append((lid, z))
             unmapped = left
         if unmapped:
-            statuses += filt.initializer.process(filt, frame.t, frame.pan, sigma, unmapped)
+            statuses += filt.initializer.process(filt.port, frame.t, frame.pan, sigma, unmapped)
         return statuses

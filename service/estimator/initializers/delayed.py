@@ -15,6 +15,8 @@ removed. The policies differ only in ``admissible`` and ``choose``:
 """
 from __future__ import annotations
 
+import copy
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass, field
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..angles import wrap
-from ..triangulation import Intersection, intersect
+from ..triangulation import MIN_ABS_SIN, Intersection
 from ..updater import MeasurementStatus
 from ..vehicle import POSE
 from .base import InitRecord, Initializer, Pending, require_positive_fields
@@ -136,6 +138,24 @@ class DelayedInitializer(Initializer):
         self.candidates: dict[int, Candidate] = {}
         self._clone_ids = itertools.count()
         self._n_clones = 0
+        #: source id -> (its stored clones, indices of the pair pending() chose among them): the
+        #: choice is redone only when the stored sightings change.
+        self._pending_choice: dict[int, tuple[tuple, tuple[int, int] | None]] = {}
+
+    def __deepcopy__(self, memo):
+        """A rollback point, made once per frame: the candidates are copied by hand (the generic
+        deepcopy of their sightings cost more than a small map's whole update), the frozen
+        parameters are shared, every other attribute is deep-copied."""
+        new = object.__new__(type(self))
+        memo[id(self)] = new
+        for name, value in self.__dict__.items():
+            if name == "candidates":
+                value = {lid: dataclasses.replace(c, stored=[copy.copy(s) for s in c.stored])
+                         for lid, c in value.items()}
+            elif name != "params":
+                value = copy.deepcopy(value, memo)
+            new.__dict__[name] = value
+        return new
 
     # --- policy hooks ------------------------------------------------------------------------
     def admissible(self, pair: PairEstimate) -> bool:
@@ -158,19 +178,19 @@ class DelayedInitializer(Initializer):
     def owns(self, source_id: int) -> bool:
         return source_id in self.candidates
 
-    def process(self, filt, t, pan, sigma, unmapped):
+    def process(self, port, t, pan, sigma, unmapped):
         statuses: list[MeasurementStatus] = []
         if self.max_clones is None:
-            self.max_clones = filt.config.max_clones
+            self.max_clones = port.max_clones
         for lid, z in unmapped:
             current = Sighting(t, z, pan, sigma, None)
             cand = self.candidates.get(lid)
             if cand is None:
-                statuses.append(self._start(filt, lid, current))
+                statuses.append(self._start(port, lid, current))
                 continue
             cand.last_t = t
             cand.seen += 1
-            pairs = [p for s in cand.stored if (p := self._pair(filt, s, current)) is not None]
+            pairs = [p for p in self._pairs(port, [(s, current) for s in cand.stored]) if p is not None]
             admissible = [p for p in pairs if self.admissible(p)]
             choice = self.choose(admissible, forced=False)
             trigger = self.trigger
@@ -178,17 +198,17 @@ class DelayedInitializer(Initializer):
                 # The buffer is full: decide now, or make room by thinning it.
                 choice, trigger = self.choose(admissible, forced=True), "buffer_full"
                 if choice is None:
-                    self._thin(filt, cand)
+                    self._thin(port, cand)
             if choice is not None:
-                statuses += self._initialize(filt, cand, choice, current, trigger)
+                statuses += self._initialize(port, cand, choice, current, trigger)
             else:
-                self._maybe_store(filt, cand, current)
+                self._maybe_store(port, cand, current)
                 statuses.append(_status(t, lid, "candidate"))
         for cand in list(self.candidates.values()):
             lost = t - cand.last_t > self.params.lost_timeout
             old = t - cand.first_t > self.params.max_wait
             if lost or old:
-                statuses += self._decide_now(filt, cand, "lost" if lost else "max_wait")
+                statuses += self._decide_now(port, cand, "lost" if lost else "max_wait")
         return statuses
 
     def candidate_count(self) -> int:
@@ -201,12 +221,26 @@ class DelayedInitializer(Initializer):
             for s in cand.stored:
                 s.t += dt
 
-    def pending(self, filt) -> list[Pending]:
+    def pending(self, port) -> list[Pending]:
+        """Each candidate's best stored pair, evaluated on the current state. Which pair is best
+        is decided again only for a candidate whose stored sightings changed since the last
+        call (O(its pairs)); the others cost one pair each (O(candidates), not O(pairs))."""
         out = []
+        choices = {}
         for cand in self.candidates.values():
             best = None
             if len(cand.stored) >= 2:
-                best = self.choose(self._admissible_stored_pairs(filt, cand), forced=True)
+                key = tuple(s.clone for s in cand.stored)
+                hit = self._pending_choice.get(cand.source_id)
+                if hit is not None and hit[0] == key:
+                    ij = hit[1]
+                    if ij is not None:
+                        pair = self._pair(port, cand.stored[ij[0]], cand.stored[ij[1]])
+                        best = self.choose([pair] if pair is not None and self.admissible(pair) else [], forced=True)
+                else:
+                    best = self.choose(self._admissible_stored_pairs(port, cand), forced=True)
+                    ij = None if best is None else (_index(cand.stored, best.a), _index(cand.stored, best.b))
+                choices[cand.source_id] = (key, ij)
             out.append(
                 Pending(
                     cand.source_id,
@@ -216,10 +250,11 @@ class DelayedInitializer(Initializer):
                     None if best is None else best.cov.copy(),
                 )
             )
+        self._pending_choice = choices
         return out
 
     # --- internals ---------------------------------------------------------------------------
-    def _make_room(self, filt, holding: int, asking: Candidate | None = None) -> bool:
+    def _make_room(self, port, holding: int, asking: Candidate | None = None) -> bool:
         """The clone budget is shared fairly: when it is full, the candidate that holds the
         most clones (more than ``holding + 1``, and more than two) gives up its least useful
         sighting. Without this, a few ids seen on parallel rays (a hostile or a distant
@@ -230,7 +265,7 @@ class DelayedInitializer(Initializer):
         others = [c for c in self.candidates.values() if c is not asking]
         greedy = max(others, key=lambda c: len(c.stored), default=None)
         if greedy is not None and len(greedy.stored) > max(2, holding + 1):
-            self._thin(filt, greedy)
+            self._thin(port, greedy)
             self.counters["budget_shared"] += 1
             return True
         # Then a hopeless candidate: seen many times, never an admissible pair (a ray that
@@ -238,27 +273,25 @@ class DelayedInitializer(Initializer):
         hopeless = sorted((c for c in others if c.seen >= self.params.hopeless_after),
                           key=lambda c: -c.seen)
         for cand in hopeless[:4]:
-            if not self._admissible_stored_pairs(filt, cand):
-                self._discard(filt, cand)
+            if not self._admissible_stored_pairs(port, cand):
+                self._discard(port, cand)
                 self.counters["evicted_hopeless"] += 1
                 return True
         return False
 
-    def _start(self, filt, lid, current: Sighting) -> MeasurementStatus:
-        if not self._make_room(filt, 0):
+    def _start(self, port, lid, current: Sighting) -> MeasurementStatus:
+        if not self._make_room(port, 0):
             self.counters["clone_budget_full"] += 1
             return _status(current.t, lid, "clone_budget_full")
         cand = Candidate(lid, current.t, current.t, seen=1)
-        self._store(filt, cand, current)
+        self._store(port, cand, current)
         self.candidates[lid] = cand
         self.counters["started"] += 1
         return _status(current.t, lid, "candidate")
 
-    def _store(self, filt, cand: Candidate, s: Sighting) -> None:
+    def _store(self, port, cand: Candidate, s: Sighting) -> None:
         key = ("clone", next(self._clone_ids))
-        filt.state.augment(
-            key, filt.state.x[list(POSE)], list(POSE), np.eye(3), first=filt.pose_first_estimate()
-        )
+        port.clone_pose(key)
         self._n_clones += 1
         s.clone = key
         cand.stored.append(s)
@@ -266,107 +299,146 @@ class DelayedInitializer(Initializer):
     def _full(self, cand: Candidate) -> bool:
         return self.stores_sightings and len(cand.stored) >= self.params.max_sightings
 
-    def _thin(self, filt, cand: Candidate) -> None:
+    def _thin(self, port, cand: Candidate) -> None:
         """Drop the stored sighting (never the first) whose ray is closest to its predecessor's:
         it adds the least parallax. Its bearing is lost, which is what the buffer bound costs."""
-        x = filt.state.x
-        rays = [_ray(x, self._pose_idx(filt, s), s) for s in cand.stored]
+        x = port.x
+        rays = [_ray(x, self._pose_idx(port, s), s) for s in cand.stored]
         gaps = [abs(wrap(rays[i] - rays[i - 1])) for i in range(1, len(rays))]
         victim = cand.stored.pop(1 + int(np.argmin(gaps)))
-        filt.state.remove(victim.clone)
+        port.remove([victim.clone])
         self._n_clones -= 1
         self.counters["thinned"] += 1
 
-    def _maybe_store(self, filt, cand: Candidate, current: Sighting) -> None:
+    def _maybe_store(self, port, cand: Candidate, current: Sighting) -> None:
         if not self.stores_sightings or self._full(cand):
             return
-        x = filt.state.x
+        x = port.x
         last = cand.stored[-1]
-        turned = wrap(_ray(x, POSE, current) - _ray(x, filt.state.block(last.clone).indices, last))
+        turned = wrap(_ray(x, POSE, current) - _ray(x, port.indices(last.clone), last))
         if abs(turned) >= self.params.min_store_parallax:
-            if not self._make_room(filt, len(cand.stored), asking=cand):
+            if not self._make_room(port, len(cand.stored), asking=cand):
                 self.counters["clone_budget_full"] += 1
                 return
-            self._store(filt, cand, current)
+            self._store(port, cand, current)
 
-    def _pose_idx(self, filt, s: Sighting):
-        return POSE if s.clone is None else tuple(filt.state.block(s.clone).indices)
+    def _pose_idx(self, port, s: Sighting):
+        if s.clone is None:
+            return POSE
+        o = port.offset(s.clone)
+        return (o, o + 1, o + 2)
 
-    def _pair(self, filt, a: Sighting, b: Sighting) -> PairEstimate | None:
-        x = filt.state.x
-        ia, ib = self._pose_idx(filt, a), self._pose_idx(filt, b)
-        ix = intersect(x[list(ia[1:])], _ray(x, ia, a), x[list(ib[1:])], _ray(x, ib, b))
-        if ix is None:
-            return None
-        idx = np.array(ia + ib)
-        P6 = filt.state.sub_cov(idx)
-        G_x = np.column_stack([ix.L_th1, ix.L_p1, ix.L_th2, ix.L_p2])
-        noise = a.sigma**2 * np.outer(ix.L_th1, ix.L_th1) + b.sigma**2 * np.outer(ix.L_th2, ix.L_th2)
-        cov = G_x @ P6 @ G_x.T + noise
-        G_rel = G_x.copy()
-        G_rel[:, 4:6] -= np.eye(2)  # d(L - p_b)
-        cov_relative = G_rel @ P6 @ G_rel.T + noise
-        var_alpha = P6[0, 0] + P6[3, 3] - 2.0 * P6[0, 3] + a.sigma**2 + b.sigma**2
-        return PairEstimate(
-            a, b, ix, idx, G_x, noise, cov, cov_relative, math.sqrt(max(var_alpha, 0.0))
-        )
+    def _pair(self, port, a: Sighting, b: Sighting) -> PairEstimate | None:
+        return self._pairs(port, [(a, b)])[0]
 
-    def _admissible_stored_pairs(self, filt, cand: Candidate) -> list[PairEstimate]:
-        pairs = (self._pair(filt, a, b) for a, b in itertools.combinations(cand.stored, 2))
+    def _pairs(self, port, pairs: list[tuple[Sighting, Sighting]]) -> list[PairEstimate | None]:
+        """The candidate point of each pair of sightings and its first-order covariance, all
+        pairs at once (the per-pair numpy calls on 2x6 matrices cost more than the arithmetic):
+        ``triangulation.intersect`` and ``G_x P6 G_x^T + noise`` vectorized over the pairs."""
+        if not pairs:
+            return []
+        idx = np.array([self._pose_idx(port, a) + self._pose_idx(port, b) for a, b in pairs], dtype=np.intp)
+        X = port.x[idx]  # (k, 6): [psi_a, x_a, y_a, psi_b, x_b, y_b]
+        ab = np.array([(a.pan + a.z, b.pan + b.z, a.sigma, b.sigma) for a, b in pairs])
+        th1, th2 = X[:, 0] + ab[:, 0], X[:, 3] + ab[:, 1]
+        sn = np.sin(th2 - th1)
+        ok = np.abs(sn) >= MIN_ABS_SIN
+        sn = np.where(ok, sn, 1.0)
+        c1, s1, c2, s2 = np.cos(th1), np.sin(th1), np.cos(th2), np.sin(th2)
+        dx, dy = X[:, 4] - X[:, 1], X[:, 5] - X[:, 2]
+        r1 = (dx * s2 - dy * c2) / sn
+        r2 = (dx * s1 - dy * c1) / sn
+        k = len(pairs)
+        G = np.empty((k, 2, 6))  # dL/d[psi_a, x_a, y_a, psi_b, x_b, y_b]
+        G[:, 0, 0], G[:, 1, 0] = r1 * c2 / sn, r1 * s2 / sn  # L_th1 = r1 u2 / s
+        G[:, 0, 1], G[:, 0, 2] = -c2 * s1 / sn, c2 * c1 / sn  # L_p1 = u2 n1^T / s
+        G[:, 1, 1], G[:, 1, 2] = -s2 * s1 / sn, s2 * c1 / sn
+        G[:, 0, 3], G[:, 1, 3] = -r2 * c1 / sn, -r2 * s1 / sn  # L_th2 = -r2 u1 / s
+        G[:, 0, 4], G[:, 0, 5] = c1 * s2 / sn, -c1 * c2 / sn  # L_p2 = -u1 n2^T / s
+        G[:, 1, 4], G[:, 1, 5] = s1 * s2 / sn, -s1 * c2 / sn
+        P6 = port.sub_covs(idx)  # (k, 6, 6)
+        L_th1, L_th2 = G[:, :, 0], G[:, :, 3]
+        va, vb = ab[:, 2] ** 2, ab[:, 3] ** 2
+        noise = (va[:, None, None] * L_th1[:, :, None] * L_th1[:, None, :]
+                 + vb[:, None, None] * L_th2[:, :, None] * L_th2[:, None, :])
+        cov = G @ P6 @ G.transpose(0, 2, 1) + noise
+        G_rel = G.copy()
+        G_rel[:, 0, 4] -= 1.0  # d(L - p_b)
+        G_rel[:, 1, 5] -= 1.0
+        cov_relative = G_rel @ P6 @ G_rel.transpose(0, 2, 1) + noise
+        var_alpha = P6[:, 0, 0] + P6[:, 3, 3] - 2.0 * P6[:, 0, 3] + va + vb
+        sigma_alpha = np.sqrt(np.maximum(var_alpha, 0.0))
+        px, py = X[:, 1] + r1 * c1, X[:, 2] + r1 * s1
+        out: list[PairEstimate | None] = []
+        for i, (a, b) in enumerate(pairs):
+            if not ok[i]:
+                out.append(None)
+                continue
+            Gi = G[i]
+            ix = Intersection(np.array([px[i], py[i]]), float(r1[i]), float(r2[i]), wrap(float(th2[i] - th1[i])),
+                              Gi[:, 1:3], Gi[:, 0], Gi[:, 4:6], Gi[:, 3])
+            out.append(PairEstimate(a, b, ix, idx[i], Gi, noise[i], cov[i], cov_relative[i], float(sigma_alpha[i])))
+        return out
+
+    def _admissible_stored_pairs(self, port, cand: Candidate) -> list[PairEstimate]:
+        pairs = self._pairs(port, list(itertools.combinations(cand.stored, 2)))
         return [p for p in pairs if p is not None and self.admissible(p)]
 
-    def _decide_now(self, filt, cand: Candidate, why: str) -> list[MeasurementStatus]:
-        choice = self.choose(self._admissible_stored_pairs(filt, cand), forced=True)
+    def _decide_now(self, port, cand: Candidate, why: str) -> list[MeasurementStatus]:
+        choice = self.choose(self._admissible_stored_pairs(port, cand), forced=True)
         if choice is not None:
             self.counters[f"initialized_on_{why}"] += 1
-            return self._initialize(filt, cand, choice, None, why)
+            return self._initialize(port, cand, choice, None, why)
         self.counters[f"dropped_{why}"] += 1
-        self._discard(filt, cand)
+        self._discard(port, cand)
         return []
 
-    def _discard(self, filt, cand: Candidate) -> None:
-        for s in cand.stored:
-            filt.state.remove(s.clone)
-            self._n_clones -= 1
+    def _discard(self, port, cand: Candidate) -> None:
+        port.remove([s.clone for s in cand.stored])  # one pass, not one per clone
+        self._n_clones -= len(cand.stored)
         del self.candidates[cand.source_id]
 
-    def _initialize(self, filt, cand, pair: PairEstimate, current: Sighting | None, trigger: str):
+    def _initialize(self, port, cand, pair: PairEstimate, current: Sighting | None, trigger: str):
         lid = cand.source_id
-        if len(filt.landmarks) >= filt.config.max_landmarks:
+        if port.map_full():
             self.counters["map_full"] += 1
-            self._discard(filt, cand)
-            return [_status(filt.t, lid, "map_full")]
+            self._discard(port, cand)
+            return [_status(port.t, lid, "map_full")]
         key = ("lm", lid)
-        filt.state.augment(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
+        port.add_block(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
         point_from_pair = pair.ix.point.copy()
         # The bearings not used by the pair carry information too: fuse them against their clones.
         rows = [
-            filt.bearing_row(lid, "stored", s.z, s.pan, s.sigma**2, s.clone, key)
+            port.bearing_row(lid, "stored", s.z, s.pan, s.sigma**2, s.clone, key)
             for s in cand.stored
             if s is not pair.a and s is not pair.b
         ]
-        statuses = filt.fuse(rows)
-        self._discard(filt, cand)
-        filt.add_landmark(
+        statuses = port.fuse(rows)
+        self._discard(port, cand)
+        port.map_landmark(
             lid,
+            key,
             InitRecord(
                 source_id=lid,
-                t=filt.t,
+                t=port.t,
                 first_t=cand.first_t,
                 sightings=cand.seen,
                 parallax=pair.ix.parallax,
                 point_from_pair=point_from_pair,
-                point=filt.state.mean(key).copy(),
-                cov=filt.state.cov(key).copy(),
+                point=port.mean(key),
+                cov=port.cov(key),
                 method=self.name,
                 trigger=trigger,
             ),
-            key,
         )
         self.counters["initialized"] += 1
         if current is not None:
-            statuses.append(_status(filt.t, lid, "initialized"))
+            statuses.append(_status(port.t, lid, "initialized"))
         return statuses
+
+
+def _index(stored: list[Sighting], s: Sighting) -> int:
+    return next(i for i, x in enumerate(stored) if x is s)
 
 
 def _ray(x, pose_idx, s: Sighting) -> float:
