@@ -25,6 +25,7 @@ from .estimator.filter import FilterConfig
 from .estimator.initializers import NAMES, make_initializer
 from .estimator.initializers.delayed import DelayedParams
 from .estimator.initializers.inverse_depth import InverseDepthParams
+from .estimator import body_velocity, odometry, range_update
 from .fusion import GapModel
 from .samples import Limits
 from .protocol import Keys, check_key_part
@@ -110,9 +111,19 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "max_clones": (_F.max_clones, "", "pose clones held by a delayed initializer at once"),
         "max_dt": (_F.max_dt, "s", "longest IMU interval integrated in one step"),
         "jacobians": (_F.jacobians, "", "fej (first-estimates) or standard"),
-        "motion": ("imu", "", "the propagation input: a registered motion source (imu; see service/sensors.py)"),
+        "motion": ("imu", "", "the propagation input: a registered motion source (imu, or odometry for a wheeled robot without an IMU; service/sensors.py)"),
+        "sigma_range": (range_update.SIGMA_RANGE, "m", "noise of a range beside a bearing ([id, bearing, range] in a frame)"),
         "x0": (list(_F.x0), "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),
         "sigma0": (list(_F.P0_sigma), "same", "initial standard deviations"),
+    },
+    "odometry": {
+        "speed_density": (odometry.DEFAULT_DENSITY[0], "m/s/sqrt(Hz)", "wheel odometry as the motion input: forward-speed noise density"),
+        "yaw_rate_density": (odometry.DEFAULT_DENSITY[1], "rad/s/sqrt(Hz)", "wheel odometry as the motion input: yaw-rate noise density"),
+        "lateral_density": (odometry.DEFAULT_DENSITY[2], "m/s/sqrt(Hz)", "wheel odometry as the motion input: lateral slip of a non-slipping vehicle"),
+        "speed_scale": (1.0, "", "calibration: true forward speed over the reported one"),
+        "yaw_rate_scale": (1.0, "", "calibration: true yaw rate over the reported one"),
+        "sigma_forward": (body_velocity.SIGMA_FORWARD, "m/s", "beside an IMU: noise of the measured forward speed"),
+        "sigma_lateral": (body_velocity.SIGMA_LATERAL, "m/s", "beside an IMU: noise of the zero lateral speed (how well the tyres grip)"),
     },
     "checkpoint": {
         "path": ("", "", "checkpoint file of the filter (the map), for bslam run --resume; empty: off (docs/checkpoint.md)"),
@@ -308,6 +319,11 @@ class ServiceConfig:
                     raise ConfigError(f"health.{k}: expected 5 finite values >= 0, got {v}")
             elif not v > 0:
                 raise ConfigError(f"health.{k}: must be > 0, got {v}")
+        for k, v in cfg["odometry"].items():
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"odometry.{k}: must be finite and > 0, got {v}")
+        if not (math.isfinite(f["sigma_range"]) and f["sigma_range"] > 0):
+            raise ConfigError(f"filter.sigma_range: must be finite and > 0, got {f['sigma_range']}")
         from drivers import IMU_SOURCES
 
         if cfg["imu"]["source"] not in IMU_SOURCES:

@@ -51,7 +51,7 @@ class Engine:
         loop = cfg.section("loop")
         h = cfg.section("health")
         self.sensors = sensors or SENSORS
-        motion, updates = self.sensors.models(cfg.filter, cfg.motion_input)
+        motion, updates = self.sensors.models(cfg)
         self.filt = EkfSlam(cfg.filter, cfg.make_initializer(), motion=motion, updates=updates)
         self.limits = Limits(**cfg.section("limits"))
         self.health = Health(h["hold"], h["imu_timeout"], h["camera_timeout"])

@@ -90,7 +90,13 @@ class FusionBuffer:
         was accepted. The filter's motion input drives the clock, every other kind waits for it."""
         sensor = self.registry.of(sample)
         motion = isinstance(sample, self.filt.motion.sample_type)
-        reason = self._add_imu(sample) if motion else self._add_measurement(sensor, sample)
+        if motion:
+            reason = self._add_imu(sample)
+        elif type(sample) not in self.filt.updates:
+            # A kind this filter has no model for (the IMU of a robot that runs on odometry).
+            reason = f"{sensor.label}_unused"
+        else:
+            reason = self._add_measurement(sensor, sample)
         if reason:
             self.rejected[reason] += 1
         else:

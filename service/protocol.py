@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import msgpack
 
 from .estimator.angles import wrap
-from .samples import MAX_BEARINGS_PER_FRAME, BearingFrame, ImuSample, SampleError
+from .samples import MAX_BEARINGS_PER_FRAME, BearingFrame, ImuSample, OdometrySample, SampleError
 
 VERSION = 1
 #: An input payload larger than this is refused before it is parsed.
@@ -159,8 +159,25 @@ def encode_imu(samples: list[ImuSample]) -> bytes:
     return pack({"batch": [[s.t, s.wz, s.fx, s.fy] for s in samples]})
 
 
+def decode_odometry(payload: bytes) -> list[OdometrySample]:
+    """``{"t", "v", "wz"}`` (forward speed m/s, yaw rate rad/s, over the interval ending at
+    ``t``) -> a sample."""
+    d = _map(unpack(payload), "odometry")
+    try:
+        t, v, wz = (_number(_field(d, k, "odometry"), f"odometry.{k}") for k in ("t", "v", "wz"))
+        return [OdometrySample(t, v, wz)]
+    except SampleError as e:
+        raise ProtocolError("bad_value", str(e)) from None
+
+
+def encode_odometry(samples: list[OdometrySample]) -> bytes:
+    (s,) = samples
+    return pack({"t": s.t, "v": s.v, "wz": s.w})
+
+
 def decode_bearings(payload: bytes) -> BearingFrame:
-    """``{"t", "pan", "sigma"?, "obs": [[id, bearing], ...]}`` -> a frame."""
+    """``{"t", "pan", "sigma"?, "obs": [[id, bearing] or [id, bearing, range], ...]}`` -> a
+    frame (a range, when a camera or radio gives one, in m)."""
     d = _map(unpack(payload), "bearings")
     t = _number(_field(d, "t", "bearings"), "bearings.t")
     pan = _number(_field(d, "pan", "bearings"), "bearings.pan")
@@ -171,15 +188,20 @@ def decode_bearings(payload: bytes) -> BearingFrame:
         raise ProtocolError("bad_type", "bearings.obs: expected a list of [id, bearing]")
     if len(obs) > MAX_BEARINGS_PER_FRAME:
         raise ProtocolError("too_large", f"bearings.obs: {len(obs)} exceed {MAX_BEARINGS_PER_FRAME}")
+    ranges = []
     for i, pair in enumerate(obs):
-        if not isinstance(pair, list) or len(pair) != 2:
-            raise ProtocolError("bad_type", f"bearings.obs[{i}]: expected [id, bearing]")
-        if not isinstance(pair[1], (int, float)) or isinstance(pair[1], bool):
-            raise ProtocolError("bad_type", f"bearings.obs[{i}]: bearing must be a number")
-        if isinstance(pair[1], float) and not math.isfinite(pair[1]):
-            raise ProtocolError("non_finite", f"bearings.obs[{i}]: bearing must be finite")
+        if not isinstance(pair, list) or len(pair) not in (2, 3):
+            raise ProtocolError("bad_type", f"bearings.obs[{i}]: expected [id, bearing] or [id, bearing, range]")
+        for j, what in ((1, "bearing"), (2, "range"))[: len(pair) - 1]:
+            if not isinstance(pair[j], (int, float)) or isinstance(pair[j], bool):
+                raise ProtocolError("bad_type", f"bearings.obs[{i}]: {what} must be a number")
+            if isinstance(pair[j], float) and not math.isfinite(pair[j]):
+                raise ProtocolError("non_finite", f"bearings.obs[{i}]: {what} must be finite")
+        if len(pair) == 3:
+            ranges.append((pair[0], _number(pair[2], f"bearings.obs[{i}].range")))
     try:
-        return BearingFrame(t, pan, tuple((p[0], _number(p[1], f"bearings.obs[{i}]")) for i, p in enumerate(obs)), sigma)
+        return BearingFrame(t, pan, tuple((p[0], _number(p[1], f"bearings.obs[{i}]")) for i, p in enumerate(obs)),
+                            sigma, tuple(ranges))
     except SampleError as e:
         raise ProtocolError("bad_value", str(e)) from None
 
@@ -226,7 +248,8 @@ def fill_pan(payload: bytes, pan_at) -> bytes:
 
 
 def encode_bearings(frame: BearingFrame, with_pan: bool = True) -> bytes:
-    d = {"t": frame.t, "obs": [[i, z] for i, z in frame.obs]}
+    ranges = dict(frame.ranges)
+    d = {"t": frame.t, "obs": [[i, z, ranges[i]] if i in ranges else [i, z] for i, z in frame.obs]}
     if with_pan:
         d["pan"] = frame.pan
     if frame.sigma is not None:

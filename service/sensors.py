@@ -14,10 +14,13 @@ from typing import Any, Callable, Iterator
 
 from . import protocol
 from .estimator.bearing_update import BearingUpdate
-from .estimator.filter import FilterConfig
+from .estimator.body_velocity import BodyVelocityUpdate
 from .estimator.measurement import MotionModel, UpdateModel
+from .estimator.odometry import OdometryMotion
 from .estimator.propagator import ImuMotion
-from .samples import BearingFrame, ImuSample
+from .samples import BearingFrame, ImuSample, OdometrySample
+
+# A model factory takes the service configuration (``ServiceConfig``: ``.filter``, ``.section``).
 
 
 @dataclass(frozen=True)
@@ -28,8 +31,8 @@ class Sensor:
     encode: Callable[[list], bytes]  # samples -> payload
     #: Counter prefix of its rejections and acceptances (``frame_late``, ``imu_time_jump``).
     label: str = ""
-    motion: Callable[[FilterConfig], MotionModel] | None = None
-    update: Callable[[FilterConfig], UpdateModel] | None = None
+    motion: Callable[[Any], MotionModel] | None = None
+    update: Callable[[Any], UpdateModel] | None = None
     #: One sample per exposure: another within ``health.min_frame_interval`` is a duplicate.
     dedupe: bool = False
     #: Its silence raises ``camera_stale`` (once it has been heard from).
@@ -85,10 +88,11 @@ class Registry:
     def kinds(self) -> tuple[str, ...]:
         return tuple(self._by_kind)
 
-    def models(self, cfg: FilterConfig, motion: str = "imu") -> tuple[MotionModel, list[UpdateModel]]:
-        """The filter's models: ``motion`` drives the prediction; every other kind with an
-        update model is fused (so wheel odometry is the motion input of a robot without an IMU,
-        and a velocity measurement beside one)."""
+    def models(self, cfg: Any) -> tuple[MotionModel, list[UpdateModel]]:
+        """The filter's models for a ``ServiceConfig``: ``filter.motion`` drives the prediction;
+        every other kind with an update model is fused (so wheel odometry is the motion input of
+        a robot without an IMU, and a velocity measurement beside one)."""
+        motion = cfg.motion_input
         m = self.get(motion)
         if m is None or m.motion is None:
             choices = ", ".join(s.kind for s in self if s.motion is not None)
@@ -97,11 +101,27 @@ class Registry:
         return m.motion(cfg), updates
 
 
+def _odometry_motion(cfg) -> OdometryMotion:
+    o = cfg.section("odometry")
+    return OdometryMotion((o["speed_density"], o["yaw_rate_density"], o["lateral_density"]),
+                          (o["speed_scale"], o["yaw_rate_scale"]))
+
+
+def _body_velocity(cfg) -> BodyVelocityUpdate:
+    o = cfg.section("odometry")
+    return BodyVelocityUpdate(o["sigma_forward"], o["sigma_lateral"])
+
+
 SENSORS = Registry()
 SENSORS.register(Sensor(
     "imu", ImuSample, protocol.decode_imu, protocol.encode_imu,
-    motion=lambda cfg: ImuMotion(cfg.imu_density)))
+    motion=lambda cfg: ImuMotion(cfg.filter.imu_density)))
 SENSORS.register(Sensor(
     "bearings", BearingFrame, lambda p: [protocol.decode_bearings(p)],
     lambda frames: protocol.encode_bearings(frames[0]), label="frame",
-    update=lambda cfg: BearingUpdate(), dedupe=True, camera=True))
+    update=lambda cfg: BearingUpdate(cfg.section("filter")["sigma_range"]), dedupe=True, camera=True))
+# Wheel odometry: the motion input of a robot without an IMU (filter.motion = "odometry"), and
+# a body-velocity measurement beside one.
+SENSORS.register(Sensor(
+    "odometry", OdometrySample, protocol.decode_odometry, protocol.encode_odometry,
+    motion=_odometry_motion, update=_body_velocity))

@@ -65,15 +65,23 @@ def bearing_frames(
     states: np.ndarray,
     landmarks: np.ndarray,
     rng: np.random.Generator,
+    range_rng: np.random.Generator | None = None,
 ) -> list[BearingFrame]:
     """A frame at each time, from the true states there; bearings sorted by landmark id."""
     pans = pan_angles(spec, times, states, landmarks)
     # One draw per landmark per frame, seen or not: a landmark's noise in a frame then does not
     # depend on which others are visible, so two camera set-ups compared on one seed share it.
     noise = spec.sigma * rng.standard_normal((len(times), len(landmarks)))
+    # Range noise from a stream of its own: scenarios without ranges keep their bearings.
+    range_noise = (spec.range_sigma * range_rng.standard_normal((len(times), len(landmarks)))
+                   if spec.range_sigma > 0 and range_rng is not None else None)
     frames = []
     for j, (t, xv, pan) in enumerate(zip(times.tolist(), states, pans.tolist())):
         seen = visible_bearings(spec, xv, pan, landmarks)
         obs = tuple((i, wrap(z + noise[j, i])) for i, z in sorted(seen.items()))
-        frames.append(BearingFrame(t, pan, obs, spec.sigma))
+        ranges: tuple = ()
+        if range_noise is not None:
+            ranges = tuple((i, max(1e-3, math.hypot(*(landmarks[i] - xv[[X, Y]])) + range_noise[j, i]))
+                           for i, _ in obs)
+        frames.append(BearingFrame(t, pan, obs, spec.sigma, ranges))
     return frames

@@ -6,6 +6,7 @@ publisher starts and is paced at ``speed`` simulated seconds per wall second.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import time
 
@@ -23,19 +24,22 @@ TRUTH_RATE_HZ = 10.0
 
 class SimPublisher:
     def __init__(self, session, keys: Keys, run: SimRun, speed: float = 1.0, epoch: float = 0.0,
-                 imu: bool = True, camera: bool = True, truth: bool = True, pan: bool = True):
+                 imu: bool = True, camera: bool = True, truth: bool = True, pan: bool = True,
+                 odometry: bool = True):
         self.session, self.keys, self.run = session, keys, run
         self.speed, self.epoch = float(speed), float(epoch)
         self.with_pan = pan  # False: a camera publisher that leaves the pan to the gimbal
         self.imu_pub = session.declare_publisher(keys.imu) if imu else None
         self.cam_pub = session.declare_publisher(keys.bearings) if camera else None
         self.truth_pub = session.declare_publisher(keys.truth) if truth else None
+        # Wheel odometry, when the scenario has it.
+        self.odo_pub = session.declare_publisher(keys.input("odometry")) if odometry and run.odometry else None
         self._truth_map = protocol.pack(protocol.truth_map_message(run.landmarks, run.scenario.camera))
         self._queryable = session.declare_queryable(keys.truth_map, self._on_query, complete=True) if truth else None
         self._queries: list = []
-        self._i_imu = self._i_cam = 0
+        self._i_imu = self._i_cam = self._i_odo = 0
         self._next_truth = 0.0
-        self.sent = {"imu": 0, "frames": 0, "truth": 0}
+        self.sent = {"imu": 0, "frames": 0, "truth": 0, "odometry": 0}
 
     def _on_query(self, query) -> None:
         self._queries.append(query)
@@ -48,19 +52,27 @@ class SimPublisher:
         while True:
             t_imu = run.imu[self._i_imu].t if self._i_imu < len(run.imu) else float("inf")
             t_cam = run.frames[self._i_cam].t if self._i_cam < len(run.frames) else float("inf")
-            if min(t_imu, t_cam) > sim_now or self.finished:
+            t_odo = run.odometry[self._i_odo].t if self._i_odo < len(run.odometry) else float("inf")
+            if min(t_imu, t_cam, t_odo) > sim_now or self.finished:
                 break
+            if t_odo <= min(t_imu, t_cam):
+                o = run.odometry[self._i_odo]
+                self._i_odo += 1
+                if self.odo_pub is not None:
+                    self.odo_pub.put(protocol.encode_odometry([dataclasses.replace(o, t=o.t + e)]))
+                    self.sent["odometry"] += 1
+                continue
             if t_cam < t_imu:
                 f = run.frames[self._i_cam]
                 self._i_cam += 1
                 if self.cam_pub is not None:
-                    self.cam_pub.put(protocol.encode_bearings(type(f)(f.t + e, f.pan, f.obs, f.sigma), self.with_pan))
+                    self.cam_pub.put(protocol.encode_bearings(dataclasses.replace(f, t=f.t + e), self.with_pan))
                     self.sent["frames"] += 1
                 continue
             batch = []
             while (
                 self._i_imu < len(run.imu)
-                and run.imu[self._i_imu].t <= min(sim_now, t_cam)
+                and run.imu[self._i_imu].t <= min(sim_now, t_cam, t_odo)
                 and len(batch) < protocol.MAX_IMU_BATCH
             ):
                 s = run.imu[self._i_imu]
@@ -84,7 +96,8 @@ class SimPublisher:
 
     @property
     def finished(self) -> bool:
-        return self._i_imu >= len(self.run.imu) and self._i_cam >= len(self.run.frames)
+        return (self._i_imu >= len(self.run.imu) and self._i_cam >= len(self.run.frames)
+                and self._i_odo >= len(self.run.odometry))
 
     async def run_realtime(self, stop: asyncio.Event | None = None, linger: float = 0.0) -> None:
         start = time.monotonic()
@@ -102,7 +115,7 @@ class SimPublisher:
             await asyncio.sleep(0.05)
 
     def close(self) -> None:
-        for p in (self.imu_pub, self.cam_pub, self.truth_pub, self._queryable):
+        for p in (self.imu_pub, self.cam_pub, self.odo_pub, self.truth_pub, self._queryable):
             if p is not None:
                 try:
                     p.undeclare()

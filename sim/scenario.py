@@ -101,6 +101,7 @@ class CameraSpec:
     pan_period: float = 8.0  # s, "sweep"
     track_id: int = 0  # landmark id, "track": keep the optical axis on this landmark
     pan_rate_max: float = 1.0  # rad/s, "track": pan slew rate limit
+    range_sigma: float = 0.0  # m, range noise; > 0: each bearing comes with its range
 
     def __post_init__(self) -> None:
         _number(self, "camera", "rate_hz", 5.0, 20.0)
@@ -121,6 +122,25 @@ class CameraSpec:
         _number(self, "camera", "pan_period", 0.0, 3600.0, lo_open=True)
         _integer(self, "camera", "track_id", 0, 2**31)
         _number(self, "camera", "pan_rate_max", 0.0, 10.0, lo_open=True)
+        _number(self, "camera", "range_sigma", 0.0, 10.0)
+
+
+@dataclass(frozen=True)
+class OdometrySpec:
+    """Wheel odometry: forward speed and yaw rate over each interval, with white noise."""
+
+    rate_hz: float = 0.0  # Hz; 0: no odometry
+    speed_density: float = 0.02  # m/s/sqrt(Hz)
+    yaw_rate_density: float = 0.005  # rad/s/sqrt(Hz)
+
+    def __post_init__(self) -> None:
+        _number(self, "odometry", "rate_hz", 0.0, 200.0)
+        _number(self, "odometry", "speed_density", 0.0, 1.0, lo_open=True)
+        _number(self, "odometry", "yaw_rate_density", 0.0, 1.0, lo_open=True)
+
+
+#: What drives the filter in a scenario's evaluation: the IMU, or wheel odometry (no IMU).
+MOTION_INPUTS = ("imu", "odometry")
 
 
 @dataclass(frozen=True)
@@ -134,6 +154,8 @@ class Scenario:
     vehicle: VehicleSpec = field(default_factory=VehicleSpec)
     imu: ImuSpec = field(default_factory=ImuSpec)
     camera: CameraSpec = field(default_factory=CameraSpec)
+    odometry: OdometrySpec = field(default_factory=OdometrySpec)
+    motion: str = "imu"  # one of MOTION_INPUTS: the filter's propagation input
 
     def __post_init__(self) -> None:
         for key in ("name", "description", "world"):
@@ -149,7 +171,12 @@ class Scenario:
             _integer(self, "", "waypoints_limit", 1, len(world.waypoints))
         _integer(self, "", "laps", 1, 100)
         _number(self, "", "duration_max", 0.0, 36000.0, lo_open=True)
-        for key, cls in (("vehicle", VehicleSpec), ("imu", ImuSpec), ("camera", CameraSpec)):
+        if self.motion not in MOTION_INPUTS:
+            raise ScenarioError(f"motion: must be one of {', '.join(MOTION_INPUTS)}, got {self.motion!r}")
+        if self.motion == "odometry" and not self.odometry.rate_hz > 0:
+            raise ScenarioError("motion: odometry needs odometry.rate_hz > 0")
+        for key, cls in (("vehicle", VehicleSpec), ("imu", ImuSpec), ("camera", CameraSpec),
+                         ("odometry", OdometrySpec)):
             if not isinstance(getattr(self, key), cls):
                 raise ScenarioError(f"{key}: expected a {cls.__name__}")
         if self.camera.pan_policy == "track" and self.camera.track_id >= len(world.landmarks):
@@ -163,7 +190,7 @@ class Scenario:
 def scenario_from_dict(data: Mapping[str, Any], default_name: str = "scenario") -> Scenario:
     """Build a scenario from a parsed TOML document, rejecting keys it does not know."""
     top = dict(data)
-    sections = {"vehicle": VehicleSpec, "imu": ImuSpec, "camera": CameraSpec}
+    sections = {"vehicle": VehicleSpec, "imu": ImuSpec, "camera": CameraSpec, "odometry": OdometrySpec}
     scalar_keys = {f.name for f in dataclasses.fields(Scenario)} - sections.keys()
     _reject_unknown("", top, scalar_keys | sections.keys())
     specs = {}

@@ -6,14 +6,16 @@ from __future__ import annotations
 
 import argparse
 import heapq
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from service.samples import BearingFrame, ImuSample
+from service.samples import BearingFrame, ImuSample, OdometrySample
 
 from .camera import bearing_frames, frame_times
 from .imu import imu_samples
+from .odometry import odometry_samples
 from .scenario import Scenario, list_scenarios, load_scenario
 from .trajectory import Trajectory, drive
 from .world import load_world
@@ -31,6 +33,7 @@ class SimRun:
     frame_truth: np.ndarray  # (F, 5) exact truth at each frame time
     landmarks: dict[int, np.ndarray]  # id -> (2,) true position, m
     completed: bool  # the route was finished (False: duration_max cut it short)
+    odometry: list[OdometrySample] = dataclasses.field(default_factory=list)  # empty: none
 
     @property
     def duration(self) -> float:
@@ -40,12 +43,17 @@ class SimRun:
         """Exact truth ``[psi, vx, vy, x, y]`` at any ``t`` in ``[0, duration]``."""
         return Trajectory(self.truth_t, self.truth_x, self.truth_u, self.completed).state_at(t)
 
-    def events(self) -> list[ImuSample | BearingFrame]:
-        """IMU samples and frames in time order; at equal times the IMU sample comes first,
-        because it reports the interval that ends there."""
-        imu = ((s.t, 0, i, s) for i, s in enumerate(self.imu))
-        cam = ((f.t, 1, j, f) for j, f in enumerate(self.frames))
-        return [event for *_, event in heapq.merge(imu, cam)]
+    def events(self, motion: str | None = None) -> list:
+        """The samples in time order: ``motion`` ("imu" or "odometry", default the scenario's)
+        drives the filter; the odometry is a measurement beside the IMU, the IMU is left out
+        when odometry drives. At equal times the motion sample comes first, because it reports
+        the interval that ends there."""
+        motion = motion or self.scenario.motion
+        streams = [self.imu, self.odometry] if motion == "imu" else [self.odometry, []]
+        first = ((s.t, 0, i, s) for i, s in enumerate(streams[0]))
+        other = ((s.t, 1, i, s) for i, s in enumerate(streams[1]))
+        cam = ((f.t, 2, j, f) for j, f in enumerate(self.frames))
+        return [event for *_, event in heapq.merge(first, other, cam)]
 
     def summary(self) -> dict:
         seen = {i for f in self.frames for i, _ in f.obs}
@@ -72,7 +80,9 @@ def simulate(scenario: Scenario | str, seed: int) -> SimRun:
     """
     if isinstance(scenario, str):
         scenario = load_scenario(scenario)
-    imu_rng, camera_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
+    # Streams of their own (the first two as before: adding a sensor leaves the others' noise).
+    imu_rng, camera_rng, odometry_rng, range_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
     world = load_world(scenario.world)
     route = np.tile(world.waypoints[: scenario.waypoints_limit], (scenario.laps, 1))
     truth = drive(scenario.vehicle, route, scenario.imu.rate_hz, scenario.duration_max)
@@ -83,13 +93,14 @@ def simulate(scenario: Scenario | str, seed: int) -> SimRun:
         scenario=scenario,
         seed=seed,
         imu=imu_samples(scenario.imu, truth, imu_rng),
-        frames=bearing_frames(scenario.camera, times, frame_truth, world.landmarks, camera_rng),
+        frames=bearing_frames(scenario.camera, times, frame_truth, world.landmarks, camera_rng, range_rng),
         truth_t=truth.t,
         truth_x=truth.x,
         truth_u=truth.u,
         frame_truth=frame_truth,
         landmarks=world.landmark_dict(),
         completed=truth.completed,
+        odometry=odometry_samples(scenario.odometry, truth, odometry_rng),
     )
 
 

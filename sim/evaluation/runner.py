@@ -12,7 +12,12 @@ import numpy as np
 from scipy.stats import chi2
 
 from service.estimator.angles import wrap
+from service.estimator import body_velocity, odometry, range_update
+from service.estimator.bearing_update import BearingUpdate
+from service.estimator.body_velocity import BodyVelocityUpdate
 from service.estimator.filter import EkfSlam, FilterConfig
+from service.estimator.odometry import OdometryMotion
+from service.samples import BearingFrame
 from service.estimator.initializers import make_initializer
 from service.estimator.sequencer import Sequencer
 
@@ -42,6 +47,24 @@ def filter_config_for(run: SimRun, **overrides) -> FilterConfig:
     return replace(cfg, **overrides)
 
 
+def models_for(run: SimRun) -> dict:
+    """The filter's motion and update models for the scenario's sensors, at their true noise:
+    the IMU or wheel odometry drives it, the camera's bearings (with their ranges, if any) and
+    wheel odometry beside an IMU are fused."""
+    sc = run.scenario
+    odo = sc.odometry
+    bearings = BearingUpdate(sc.camera.range_sigma if sc.camera.range_sigma > 0 else range_update.SIGMA_RANGE)
+    if sc.motion == "odometry":
+        motion = OdometryMotion((odo.speed_density, odo.yaw_rate_density, odometry.DEFAULT_DENSITY[2]))
+        return {"motion": motion, "updates": [bearings]}
+    updates: list = [bearings]
+    if run.odometry:
+        # The body velocity's noise over one odometry interval, and a vehicle that does not slip.
+        sigma = odo.speed_density * math.sqrt(odo.rate_hz)
+        updates.append(BodyVelocityUpdate(sigma, body_velocity.SIGMA_LATERAL))
+    return {"updates": updates}
+
+
 @dataclass
 class FilterTrace:
     """The filter's vehicle estimate at every frame time, and what it did."""
@@ -65,12 +88,14 @@ class FilterTrace:
 
 def run_filter(run: SimRun, initializer: str, init_params: dict | None = None, **config) -> FilterTrace:
     init = make_initializer(initializer, **(init_params or {}))
-    filt = EkfSlam(filter_config_for(run, **config), init, t0=0.0)
+    filt = EkfSlam(filter_config_for(run, **config), init, t0=0.0, **models_for(run))
     seq = Sequencer(filt)
     xs, Ps, ts, nis = [], [], [], []
     start = time.perf_counter()
     for e in run.events():
         for res in seq.add(e):
+            if not isinstance(res.sample, BearingFrame):
+                continue  # the trace is taken at the camera's frames (the metrics' times)
             xs.append(filt.state.x[:5].copy())
             Ps.append(filt.state.P_vehicle.copy())
             ts.append(res.t)
@@ -408,6 +433,11 @@ def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_ser
     seen = sightings_by_landmark(run)
     out = {name: metrics(run, tr, seen) for name, tr in traces.items()}
     batch_metrics = None
+    # The smoother solves the IMU-and-bearings problem: with another motion input or other
+    # measurements it would not be this filter's problem, so there is no yardstick then.
+    sc = run.scenario
+    if sc.motion != "imu" or run.odometry or sc.camera.range_sigma > 0:
+        batch = False
     if batch:
         start_from = traces.get("constrained") or next(iter(traces.values()))  # a good start
         causal = None
