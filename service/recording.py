@@ -65,9 +65,15 @@ SCHEMAS: dict[str, dict] = {
             "t": _num("s"), "pan": _num("rad, camera azimuth from body x, counter-clockwise"),
             "sigma": _num("rad, bearing noise of this frame"),
             "obs": {"type": "array", "maxItems": 1024,
-                    "items": {"type": "array", "minItems": 2, "maxItems": 2,
-                              "items": [{"type": "integer", "minimum": 0}, _num("rad from the optical axis")]}},
+                    "items": {"type": "array", "minItems": 2, "maxItems": 3,
+                              "items": [{"type": "integer", "minimum": 0}, _num("rad from the optical axis"),
+                                        {"type": "number", "exclusiveMinimum": 0, "description": "m, range (optional)"}]}},
         },
+    },
+    "odometry": {
+        "title": "bslam.odometry", "description": "wheel odometry over the interval ending at t",
+        "type": "object", "required": ["t", "v", "wz"],
+        "properties": {"t": _num("s"), "v": _num("m/s, forward speed"), "wz": _num("rad/s, yaw rate")},
     },
     "state": {
         "title": "bslam.state", "type": "object",
@@ -96,9 +102,11 @@ SCHEMAS: dict[str, dict] = {
         "title": "bslam.status", "type": "object", "required": ["v", "t", "fields", "records"],
         "properties": {
             "v": {"type": "integer"}, "t": _NULLABLE_T,
+            "pan": {"type": ["number", "null"], "description": "rad, the frame's pan (null: not a frame)"},
             "fields": {"type": "array", "items": {"type": "string"}},
-            "records": {"type": "array", "items": {"type": "array", "minItems": 8, "maxItems": 8},
-                        "description": "[id, kind, innovation, variance, nis, test_ratio, fused, reason]"},
+            "records": {"type": "array", "items": {"type": "array", "minItems": 8, "maxItems": 9},
+                        "description": "[id, kind, innovation, variance, nis, test_ratio, fused, reason, bearing] "
+                                       "(bearing since the view; older files have 8)"},
         },
     },
     "diagnostics": {
