@@ -119,7 +119,10 @@ class Engine:
 
     def _reject(self, reason: str, message: str) -> None:
         self.rejected[reason] += 1
-        self.health.event(Flag.INPUT_REJECTED, self.filt.t)
+        # A kind this filter has no model for (the IMU of a robot that runs on odometry) is
+        # counted but is not bad input: it does not degrade the status.
+        if not reason.endswith("_unused"):
+            self.health.event(Flag.INPUT_REJECTED, self.filt.t)
         self.logger.warn(reason, message)
 
     def finish(self) -> None:

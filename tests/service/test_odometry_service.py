@@ -52,6 +52,9 @@ def test_the_imu_of_a_robot_that_runs_on_odometry_is_counted_as_unused():
     eng.ingest("odometry", protocol.encode_odometry([OdometrySample(0.1, 1.0, 0.1)]))
     eng.ingest("imu", protocol.pack({"t": 0.1, "wz": 0.0, "fx": 0.0, "fy": 0.0}))
     assert eng.rejected["imu:imu_unused"] == 1 and not any("internal" in k for k in eng.rejected)
+    assert "input_rejected" not in eng.state_message()["flags"]  # counted, but not bad input
+    eng.ingest("imu", b"not msgpack")
+    assert "input_rejected" in eng.state_message()["flags"]
 
 
 @pytest.mark.asyncio
