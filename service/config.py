@@ -67,6 +67,9 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "sigma_min": (_L.sigma_min, "rad", "smallest bearing sigma accepted in a frame"),
         "sigma_max": (_L.sigma_max, "rad", "largest bearing sigma accepted in a frame"),
         "time_max": (_L.time_max, "s", "largest |t| accepted"),
+        "speed_max": (_L.speed_max, "m/s", "largest |v| of wheel odometry accepted"),
+        "range_min": (_L.range_min, "m", "smallest range beside a bearing accepted (else the frame is out_of_range)"),
+        "range_max": (_L.range_max, "m", "largest range beside a bearing accepted"),
     },
     "health": {
         "imu_timeout": (0.5, "s", "no IMU accepted this long (wall clock): status stale"),

@@ -110,18 +110,17 @@ class Engine:
                 self.health.event(Flag.TICK_FAULT, self.filt.t)
                 continue
             if reason:
-                self._reject(f"{kind}:{reason}", f"t={s.t}")
+                # A kind this filter has no model for is counted, but it is not bad input.
+                self._reject(f"{kind}:{reason}", f"t={s.t}", bad_input=self.fusion.uses(s))
             elif isinstance(s, self.filt.motion.sample_type):
                 self.health.imu_arrived(wall)
             elif sensor.camera:
                 self.health.frame_arrived(wall)
             self._supervise(repair=self.fusion.rejected["filter_StateError"] != faults)
 
-    def _reject(self, reason: str, message: str) -> None:
+    def _reject(self, reason: str, message: str, bad_input: bool = True) -> None:
         self.rejected[reason] += 1
-        # A kind this filter has no model for (the IMU of a robot that runs on odometry) is
-        # counted but is not bad input: it does not degrade the status.
-        if not reason.endswith("_unused"):
+        if bad_input:
             self.health.event(Flag.INPUT_REJECTED, self.filt.t)
         self.logger.warn(reason, message)
 

@@ -92,8 +92,7 @@ class FusionBuffer:
         motion = isinstance(sample, self.filt.motion.sample_type)
         if motion:
             reason = self._add_imu(sample)
-        elif type(sample) not in self.filt.updates:
-            # A kind this filter has no model for (the IMU of a robot that runs on odometry).
+        elif not self.uses(sample):
             reason = f"{sensor.label}_unused"
         else:
             reason = self._add_measurement(sensor, sample)
@@ -102,6 +101,11 @@ class FusionBuffer:
         else:
             self.accepted[sensor.label] += 1
         return reason
+
+    def uses(self, sample) -> bool:
+        """Has the filter a model for this sample? (The IMU of a robot that runs on odometry
+        has none: it is counted as unused, which is not bad input.)"""
+        return isinstance(sample, self.filt.motion.sample_type) or type(sample) in self.filt.updates
 
     def _add_imu(self, s) -> str | None:
         if self._resume is not None and self.latest_imu_t is None:

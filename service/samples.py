@@ -108,6 +108,9 @@ class BearingFrame:
             return "pan"
         if self.sigma is not None and not (limits.sigma_min <= self.sigma <= limits.sigma_max):
             return "sigma"
+        # A range no camera or radio gives would place a landmark anywhere (or overflow).
+        if any(not (limits.range_min <= r <= limits.range_max) for _, r in self.ranges):
+            return "ranges"
         return None
 
 
@@ -134,10 +137,6 @@ def _ranges(raw_ranges, ids: set[int]) -> tuple[tuple[int, float], ...]:
     return tuple(out)
 
 
-#: m/s. A wheel speed beyond this is a fault, never a measurement.
-MAX_WHEEL_SPEED = 100.0
-
-
 @dataclass(frozen=True, slots=True)
 class OdometrySample:
     """Wheel odometry (or a velocity command): forward speed and yaw rate in the body frame.
@@ -154,7 +153,7 @@ class OdometrySample:
             object.__setattr__(self, name, _finite(name, getattr(self, name)))
 
     def out_of_range(self, limits: "Limits") -> str | None:
-        if abs(self.v) > MAX_WHEEL_SPEED:
+        if abs(self.v) > limits.speed_max:
             return "v"
         if abs(self.w) > limits.gyro_max:
             return "w"
@@ -174,14 +173,20 @@ class Limits:
     sigma_min: float = 1.7e-5  # rad
     sigma_max: float = 0.52  # rad
     time_max: float = 1e10  # s, |t|
+    speed_max: float = 100.0  # m/s, |wheel speed|
+    range_min: float = 0.01  # m, a range beside a bearing
+    range_max: float = 5000.0  # m
 
     def __post_init__(self) -> None:
-        for name in ("gyro_max", "accel_max", "pan_max", "sigma_min", "sigma_max", "time_max"):
+        for name in ("gyro_max", "accel_max", "pan_max", "sigma_min", "sigma_max", "time_max", "speed_max",
+                     "range_min", "range_max"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"limits.{name}: must be finite and > 0, got {v!r}")
         if self.sigma_min >= self.sigma_max:
             raise ValueError("limits.sigma_min: must be below sigma_max")
+        if self.range_min >= self.range_max:
+            raise ValueError("limits.range_min: must be below range_max")
 
     def check(self, s) -> str | None:
         """The name of the first value out of range, or None. Each sample type checks its own

@@ -20,11 +20,12 @@ from .estimator.odometry import OdometryMotion
 from .estimator.propagator import ImuMotion
 from .samples import BearingFrame, ImuSample, OdometrySample
 
-# A model factory takes the service configuration (``ServiceConfig``: ``.filter``, ``.section``).
-
 
 @dataclass(frozen=True)
 class Sensor:
+    """``motion`` and ``update`` are model factories: they take the service configuration
+    (``ServiceConfig``: ``.filter``, ``.section``) and return the model."""
+
     kind: str  # record kind and key leaf
     sample_type: type
     decode: Callable[[bytes], list]  # payload -> samples; raises protocol.ProtocolError

@@ -73,8 +73,11 @@ def bearing_frames(
     # depend on which others are visible, so two camera set-ups compared on one seed share it.
     noise = spec.sigma * rng.standard_normal((len(times), len(landmarks)))
     # Range noise from a stream of its own: scenarios without ranges keep their bearings.
-    range_noise = (spec.range_sigma * range_rng.standard_normal((len(times), len(landmarks)))
-                   if spec.range_sigma > 0 and range_rng is not None else None)
+    range_noise = None
+    if spec.range_sigma > 0:
+        if range_rng is None:
+            raise ValueError("camera.range_sigma > 0 needs range_rng, the ranges' noise stream")
+        range_noise = spec.range_sigma * range_rng.standard_normal((len(times), len(landmarks)))
     frames = []
     for j, (t, xv, pan) in enumerate(zip(times.tolist(), states, pans.tolist())):
         seen = visible_bearings(spec, xv, pan, landmarks)

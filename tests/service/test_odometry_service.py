@@ -96,3 +96,25 @@ async def test_a_wheeled_robot_runs_on_odometry_over_zenoh(endpoint):
     err_offline = math.hypot(*(offline[3:5] - run.frame_truth[-1][3:5]))
     assert err < err_offline + 1.0 and len(eng.filt.landmarks) >= 5, (err, err_offline)
     assert np.all(np.isfinite(eng.filt.state.x))
+
+
+@pytest.mark.parametrize("bad", [1e300, 1e6, 1e-300])
+def test_an_absurd_range_is_rejected_and_places_no_landmark(bad):
+    """A range no sensor gives (it once placed a landmark 1e12 m away, published as tracking)."""
+    run = simulate(dataclasses.replace(load_scenario("webmap_range"), duration_max=20.0), 1)
+    eng = Engine(load(env={}))
+    frames, hostile = list(run.frames), 0
+    for s in run.imu:
+        while frames and frames[0].t <= s.t:
+            f = frames.pop(0)
+            if 2 <= len(run.frames) - len(frames) <= 5 and f.ranges:  # the first frames: new landmarks
+                f = dataclasses.replace(f, ranges=tuple((i, bad) for i, _ in f.ranges))
+                hostile += 1
+            eng.ingest("bearings", protocol.encode_bearings(f))
+        eng.ingest("imu", protocol.encode_imu([s]))
+    eng.finish()
+    assert hostile and eng.rejected["bearings:out_of_range"] == hostile
+    far = max(math.hypot(*m) for m, _ in eng.filt.landmark_estimates().values())
+    world = max(math.hypot(*p) for p in run.landmarks.values())
+    assert far < world + 10.0 and np.all(np.isfinite(eng.filt.state.x))
+    assert eng.filt.counters.get("frames_rolled_back", 0) == 0
