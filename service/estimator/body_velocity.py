@@ -63,6 +63,7 @@ SIGMA_LATERAL = 0.05
 
 class BodyVelocityUpdate:
     sample_type = OdometrySample
+    changes_map = False  # rows on the vehicle only
 
     def __init__(self, sigma_forward: float = SIGMA_FORWARD, sigma_lateral: float = SIGMA_LATERAL):
         for name, v in (("sigma_forward", sigma_forward), ("sigma_lateral", sigma_lateral)):

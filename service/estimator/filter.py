@@ -155,7 +155,9 @@ class EkfSlam:
             raise SampleError(f"no update model for a {type(sample).__name__}")
         if self.t is None or abs(sample.t - self.t) > TIME_TOLERANCE:
             raise TimeError(f"{type(sample).__name__} at {sample.t} but the filter is at {self.t}: predict to it first")
-        saved = self._save(with_state=False)
+        # A model that declares it never changes the map (no landmarks, no initializer: a
+        # velocity measurement at 50 Hz) spares the rollback point a copy of the initializer.
+        saved = self._save(with_state=False, with_map=getattr(model, "changes_map", True))
         self.state.begin()
         try:
             if self.fej and self._prior_xv is None:
@@ -176,10 +178,12 @@ class EkfSlam:
         self.counters["frames"] += 1
         return result
 
-    def _save(self, with_state: bool = True, reuse=None):
+    def _save(self, with_state: bool = True, reuse=None, with_map: bool = True):
         """What an update changes; the state itself only if ``with_state`` (a frame uses the
-        state's own transaction instead of a copy of the covariance)."""
-        return (self.state.snapshot(reuse) if with_state else None, copy.deepcopy(self.initializer),
+        state's own transaction instead of a copy of the covariance), the initializer only if
+        ``with_map``."""
+        return (self.state.snapshot(reuse) if with_state else None,
+                copy.deepcopy(self.initializer) if with_map else self.initializer,
                 dict(self.landmarks), len(self.init_log),
                 None if self._prior_xv is None else self._prior_xv.copy(), Counter(self.counters))
 

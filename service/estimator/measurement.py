@@ -45,5 +45,7 @@ class UpdateModel(Protocol):
 
     def update(self, filt: "EkfSlam", sample: Any) -> list["MeasurementStatus"]:
         """Build the rows, fuse them through ``filt.fuse`` (gated, one status per row). Called
-        inside the filter's transaction: raising rolls everything back."""
+        inside the filter's transaction: raising rolls everything back. A model that never
+        adds landmarks or touches the initializer may say so with ``changes_map = False``
+        (the rollback point then does not copy the initializer)."""
         ...

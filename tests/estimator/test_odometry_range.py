@@ -91,6 +91,52 @@ def test_a_failed_odometry_prediction_rolls_back():
         OdometrySample(0.3, float("nan"), 0.0)
 
 
+def test_a_body_velocity_update_that_fails_after_changing_the_state_rolls_back_whole():
+    """Its rollback point keeps no copy of the initializer (``changes_map = False``): the
+    vehicle, the landmarks, the candidates and the counters still come back as they were."""
+    import dataclasses
+
+    from service.estimator.propagator import ImuMotion
+    from service.samples import ImuSample
+    from sim.scenario import load_scenario
+    from sim.simulate import simulate
+
+    run = simulate(dataclasses.replace(load_scenario("webmap"), duration_max=15.0), 2)
+    cfg = FilterConfig()
+    model = body_velocity.BodyVelocityUpdate(0.05, 0.02)
+    f = EkfSlam(cfg, make_initializer("constrained"), t0=0.0, motion=ImuMotion(cfg.imu_density),
+                updates=[BearingUpdate(), model])
+    from service.estimator.sequencer import Sequencer
+
+    seq = Sequencer(f)
+    for e in run.events():
+        seq.add(e)
+        if f.landmarks and f.initializer.candidate_count() and not seq.waiting:
+            break  # a map and candidates, nothing queued
+    assert f.landmarks and f.initializer.candidate_count()
+    initializer = f.initializer
+    before = (f.state.x.copy(), f.state.P.copy(), dict(f.landmarks), dict(f.counters),
+              {lid: len(c.stored) for lid, c in initializer.candidates.items()})
+    real = model.update
+
+    def fails_after(filt, sample):
+        real(filt, sample)  # the state has changed
+        raise ArithmeticError("injected")
+
+    model.update = fails_after
+    with pytest.raises(StateError):
+        f.update(OdometrySample(f.t, 3.0, 0.0))
+    assert f.initializer is initializer
+    np.testing.assert_array_equal(f.state.x, before[0])
+    np.testing.assert_array_equal(f.state.P, before[1])
+    assert f.landmarks == before[2]
+    assert {k: v for k, v in f.counters.items() if k != "frames_rolled_back"} == before[3]
+    assert {lid: len(c.stored) for lid, c in f.initializer.candidates.items()} == before[4]
+    model.update = real
+    f.predict(ImuSample(f.t + 0.01, 0.0, 0.0, 0.0))
+    assert f.update(OdometrySample(f.t, 3.0, 0.0)).statuses  # and it goes on
+
+
 @pytest.mark.parametrize("trial", range(5))
 def test_body_velocity_jacobians_and_rotation_invariance(trial):
     xv = RNG.normal(size=5) * [2, 1, 1, 10, 10]
