@@ -22,6 +22,7 @@ import itertools
 import math
 import os
 import re
+import sys
 import threading
 import time
 from collections import Counter
@@ -52,6 +53,53 @@ def _arr(a) -> dict:
 
 def _opt_arr(a):
     return None if a is None else _arr(a)
+
+
+class _Raw:
+    """A large array's bytes, packed as msgpack bin without copying them again: ``_chunks``
+    writes them as they are. Holds its own copy (the filter goes on while a thread writes)."""
+
+    def __init__(self, a):
+        from .estimator.state import reserved_zeros
+
+        # Anonymous memory of its own: returned to the system when the write is done, not
+        # left in the allocator's heap.
+        self.array = reserved_zeros(a.size).reshape(a.shape)
+        np.copyto(self.array, a)
+        self.bytes = memoryview(self.array).cast("B")
+
+
+def _raw_arr(a) -> dict:
+    a = np.asarray(a)
+    if sys.byteorder != "little":  # pragma: no cover - the format is little-endian
+        return _arr(a)
+    return {"shape": list(a.shape), "data": _Raw(a)}
+
+
+def _bin_header(size: int) -> bytes:
+    if size < 1 << 8:
+        return b"\xc4" + size.to_bytes(1, "big")
+    if size < 1 << 16:
+        return b"\xc5" + size.to_bytes(2, "big")
+    return b"\xc6" + size.to_bytes(4, "big")
+
+
+def _has_raw(v) -> bool:
+    return isinstance(v, _Raw) or (isinstance(v, dict) and any(_has_raw(x) for x in v.values()))
+
+
+def _chunks(obj, packer, out: list) -> list:
+    """``obj`` as msgpack, in pieces: exactly ``packb(obj)`` with each ``_Raw`` as bin."""
+    if isinstance(obj, _Raw):
+        out += [_bin_header(len(obj.bytes)), obj.bytes]
+    elif isinstance(obj, dict) and _has_raw(obj):
+        out.append(packer.pack_map_header(len(obj)))
+        for k, v in obj.items():
+            out.append(packer.pack(k))
+            _chunks(v, packer, out)
+    else:
+        out.append(packer.pack(obj))
+    return out
 
 
 def _key(k) -> list:
@@ -110,6 +158,12 @@ def _filter_of(source):
 def encode_body(source, config_raw: dict, meta: dict | None = None) -> bytes:
     """The body of a checkpoint of ``source`` (an Engine or an EkfSlam), as msgpack bytes.
     Reads the filter only: its arithmetic afterwards is unchanged (no pending Phi is applied)."""
+    return b"".join(encode_chunks(source, config_raw, meta))
+
+
+def encode_chunks(source, config_raw: dict, meta: dict | None = None) -> list:
+    """``encode_body`` in pieces that hold one copy of the covariance (not the four that
+    packing it whole would make at once)."""
     filt = _filter_of(source)
     st = filt.state
     n = st.n
@@ -132,39 +186,53 @@ def encode_body(source, config_raw: dict, meta: dict | None = None) -> bytes:
         "state": {
             "n": int(n),
             "x": _arr(st._x[:n]),
-            "P": _arr(st._P[:n, :n]),
+            "P": _raw_arr(st._P[:n, :n]),
             "phi": _opt_arr(st._phi),
             "blocks": [[_key(k), int(b.offset), int(b.size), _arr(st._first[k])] for k, b in st._blocks.items()],
         },
         "initializer": _initializer_body(filt.initializer),
     }
     try:
-        return msgpack.packb(body, use_bin_type=True)
+        return _chunks(body, msgpack.Packer(use_bin_type=True), [])
     except (TypeError, ValueError, OverflowError) as e:
         raise CheckpointError(f"cannot encode the checkpoint: {e}") from None
 
 
 def frame(body: bytes) -> bytes:
     """The file's bytes for a body: the versioned header, the checksum and the body."""
-    return msgpack.packb({"format": FORMAT, "version": VERSION, "sha256": hashlib.sha256(body).digest(), "body": body},
-                         use_bin_type=True)
+    return b"".join(frame_chunks([body]))
+
+
+def frame_chunks(body: list) -> list:
+    """``frame`` of a body given in pieces, in pieces (the body's are not copied)."""
+    digest = hashlib.sha256()
+    for c in body:
+        digest.update(c)
+    size = sum(len(c) for c in body)
+    pk = msgpack.Packer(use_bin_type=True)
+    head = [pk.pack_map_header(4), pk.pack("format"), pk.pack(FORMAT), pk.pack("version"), pk.pack(VERSION),
+            pk.pack("sha256"), pk.pack(digest.digest()), pk.pack("body"), _bin_header(size)]
+    return head + list(body)
 
 
 def dumps(source, config_raw: dict, meta: dict | None = None) -> bytes:
-    return frame(encode_body(source, config_raw, meta))
+    return b"".join(frame_chunks(encode_chunks(source, config_raw, meta)))
 
 
-def write_bytes(path: str, data: bytes) -> int:
-    """Atomically replace ``path`` with ``data``: a reader sees the old file or the new one,
-    whole, whatever happens (a crash, kill -9, a power cut after the directory fsync)."""
+def write_bytes(path: str, data) -> int:
+    """Atomically replace ``path`` with ``data`` (bytes, or a list of bytes-like pieces): a
+    reader sees the old file or the new one, whole, whatever happens (a crash, kill -9, a
+    power cut after the directory fsync)."""
     path = os.path.abspath(path)
     directory = os.path.dirname(path)
     tmp = os.path.join(directory, f".{os.path.basename(path)}.tmp")
+    pieces = [data] if isinstance(data, (bytes, bytearray, memoryview)) else data
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view):]
+        for piece in pieces:
+            view = memoryview(piece)
+            while view:
+                view = view[os.write(fd, view):]
         os.fsync(fd)
     finally:
         os.close(fd)
@@ -174,12 +242,12 @@ def write_bytes(path: str, data: bytes) -> int:
         os.fsync(dfd)
     finally:
         os.close(dfd)
-    return len(data)
+    return sum(len(p) for p in pieces)
 
 
 def write(path: str, source, config_raw: dict, meta: dict | None = None) -> int:
     """Write a checkpoint of ``source`` (an Engine or an EkfSlam); returns its size in bytes."""
-    return write_bytes(path, dumps(source, config_raw, meta))
+    return write_bytes(path, frame_chunks(encode_chunks(source, config_raw, meta)))
 
 
 # --- decoding and validation ---------------------------------------------------------------
@@ -238,7 +306,18 @@ def _str(v, name) -> str:
     return v
 
 
-def _array(v, name, shape, finite=True) -> np.ndarray:
+def _symmetric(P: np.ndarray, tol: float) -> bool:
+    """``|P - P^T| <= tol`` everywhere, by row strips (no n x n temporaries)."""
+    for r0 in range(0, P.shape[0], 128):
+        strip = P[r0 : r0 + 128]
+        if not np.all(np.abs(strip - P[:, r0 : r0 + 128].T) <= tol):
+            return False
+    return True
+
+
+def _array(v, name, shape, finite=True, view=False) -> np.ndarray:
+    """``view``: a read-only view of the bytes where the platform's doubles are theirs (a
+    covariance: no copy of it), else a copy."""
     v = _dict(v, name, ("shape", "data"))
     got = tuple(_int(s, f"{name}.shape", 0) for s in _list(v["shape"], f"{name}.shape"))
     if got != tuple(shape):
@@ -246,7 +325,7 @@ def _array(v, name, shape, finite=True) -> np.ndarray:
     data = v["data"]
     if not isinstance(data, bytes) or len(data) != 8 * math.prod(shape):
         _fail(f"{name}: {len(data) if isinstance(data, bytes) else type(data).__name__} bytes of data for shape {got}")
-    a = np.frombuffer(data, dtype="<f8").astype(float).reshape(shape)
+    a = np.frombuffer(data, dtype="<f8").astype(float, copy=not view).reshape(shape)
     if finite and not np.all(np.isfinite(a)):
         _fail(f"{name}: non-finite values")
     return a
@@ -336,12 +415,12 @@ def _build(body: dict, cfg):
     if n > st.max_dim:
         _fail(f"state.n: {n} exceeds the configured max_dim {st.max_dim}")
     x = _array(s["x"], "state.x", (n,))
-    P = _array(s["P"], "state.P", (n, n))
+    P = _array(s["P"], "state.P", (n, n), view=True)
     d = np.diag(P)
     if np.any(d <= 0.0):
         _fail(f"state.P: non-positive variance at index {int(np.argmin(d))}")
     scale = max(1.0, float(np.max(np.abs(d))))
-    if not np.all(np.abs(P - P.T) <= 1e-9 * scale):
+    if not _symmetric(P, 1e-9 * scale):
         _fail("state.P: not symmetric")
     phi = None if s["phi"] is None else _array(s["phi"], "state.phi", (N_VEHICLE, N_VEHICLE))
     blocks: dict = {}
@@ -469,12 +548,7 @@ def _build(body: dict, cfg):
     if len(landmarks) + len({k for k in blocks if k[0] == "idp"}) > cfg.filter.max_landmarks:
         _fail("filter.landmarks: more than the configured max_landmarks")
     # --- load it all into the fresh filter (nothing above touched it but the initializer)
-    st._x[:n] = x
-    st._P[:n, :n] = P
-    st.n = n
-    st._blocks = blocks
-    st._first = first
-    st._phi = phi
+    st.load(x, P, blocks, first, phi)
     filt.t = t
     filt.landmarks = landmarks
     filt.init_log = records
@@ -591,10 +665,10 @@ class Writer:
         if body is not None:
             self._write(body, _filter_of(source).t)
 
-    def _encode(self, source) -> bytes | None:
+    def _encode(self, source) -> list | None:
         t0 = time.perf_counter()
         try:
-            body = encode_body(source, self.config_raw, {**self.meta, "seq": self.written + 1})
+            body = encode_chunks(source, self.config_raw, {**self.meta, "seq": self.written + 1})
         except Exception as e:
             self._error(f"encode: {type(e).__name__}: {e}")
             return None
@@ -602,10 +676,10 @@ class Writer:
         self.max_encode_ms = max(self.max_encode_ms, self.encode_ms)
         return body
 
-    def _write(self, body: bytes, t) -> None:
+    def _write(self, body: list, t) -> None:
         t0 = time.perf_counter()
         try:
-            size = write_bytes(self.path, frame(body))
+            size = write_bytes(self.path, frame_chunks(body))
         except Exception as e:
             self._error(f"write: {type(e).__name__}: {e}")
             return

@@ -1,8 +1,11 @@
 """The EKF state: preallocated mean and covariance with named blocks.
 
 Layout: the vehicle ``[psi, vx, vy, x, y]`` at indices 0-4, then blocks appended in order:
-Cartesian landmarks (2), pose clones ``[psi, x, y]`` (3), inverse-depth features (4). Storage is
-allocated once for ``max_dim`` states; the live part is the leading ``n x n`` view.
+Cartesian landmarks (2), pose clones ``[psi, x, y]`` (3), inverse-depth features (4). The
+covariance lives in address space reserved once for ``max_dim`` states, as a ``cap x cap``
+matrix with ``cap`` a little above ``n`` (the live part is its leading ``n x n`` view): rows
+nearly contiguous, so the resident memory is the live block's and full passes run at the speed
+of a tight array. ``cap`` follows ``n`` (a re-layout, O(n^2), every few dozen states).
 
 Prediction changes only the vehicle block and the vehicle-to-map cross block. The cross block
 is not touched per IMU sample: the product ``Phi`` of the vehicle transition matrices is
@@ -30,20 +33,39 @@ class StateError(RuntimeError):
     """A request the state cannot honour (full, unknown block, unhealthy covariance)."""
 
 
-def reserved_zeros(rows: int, cols: int) -> np.ndarray:
-    """Zeroed storage whose memory becomes resident only where it is written. numpy asks for
-    transparent huge pages on large arrays: the live block's rows, strided by the reserved
-    size, would then touch every 2 MB page of the buffer (the whole reservation resident at a
-    tenth of the map). Anonymous memory without huge pages keeps it to the live block."""
+def reserved_zeros(size: int) -> np.ndarray:
+    """``size`` zeroed doubles whose memory becomes resident only where written (anonymous
+    memory, no file): the covariance's storage for ``max_dim`` states costs only what the live
+    block uses. Without transparent huge pages: a 2 MB page would make resident what a few
+    rows touch."""
     try:
-        import mmap  # anonymous memory, no file
+        import mmap
 
-        mm = mmap.mmap(-1, max(8 * rows * cols, 8), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+        mm = mmap.mmap(-1, max(8 * size, 8), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
         if hasattr(mmap, "MADV_NOHUGEPAGE"):
             mm.madvise(mmap.MADV_NOHUGEPAGE)
-        return np.frombuffer(mm, dtype=float, count=rows * cols).reshape(rows, cols)
+        return np.frombuffer(mm, dtype=float, count=size)
     except (ImportError, OSError, ValueError, AttributeError):
-        return np.zeros((rows, cols))
+        return np.zeros(size)
+
+
+def release_beyond(flat: np.ndarray, used: int) -> None:
+    """Give back to the system the pages of ``flat`` past its first ``used`` doubles (they read
+    as zeros afterwards); nothing if the storage is not anonymous memory."""
+    import mmap
+
+    mm = flat.base
+    if not isinstance(mm, mmap.mmap) or not hasattr(mmap, "MADV_DONTNEED"):
+        return
+    start = -(-8 * used // mmap.PAGESIZE) * mmap.PAGESIZE
+    if start < len(mm):
+        mm.madvise(mmap.MADV_DONTNEED, start, len(mm) - start)
+
+
+def capacity(n: int, max_dim: int) -> int:
+    """The covariance's row stride for ``n`` states: room to grow by a few dozen states (or 3%)
+    before a re-layout, a resident overhead of as much."""
+    return min(max_dim, n + max(64, n // 32))
 
 
 #: Rows per block of the symmetric update: a block's strip of P and of W stay in cache.
@@ -65,6 +87,41 @@ def symmetric_downdate(src: np.ndarray, W: np.ndarray, dst: np.ndarray) -> None:
         np.subtract(src[r0:r1, r0:r1], Wb @ Wb.T, out=dst[r0:r1, r0:r1])
 
 
+#: Rows per block of a packed lower triangle: its diagonal blocks (kept whole) cost 16 rows' worth.
+PACK_BLOCK = 32
+
+
+def lower_blocks(n: int):
+    """The row blocks of the lower triangle: ``(r0, r1)``; block ``r0:r1`` holds rows
+    ``r0:r1`` up to column ``r1`` (its diagonal block whole)."""
+    return [(r0, min(n, r0 + PACK_BLOCK)) for r0 in range(0, n, PACK_BLOCK)]
+
+
+def packed_lower_size(n: int) -> int:
+    return sum((r1 - r0) * r1 for r0, r1 in lower_blocks(n))
+
+
+def pack_lower(P: np.ndarray, out: np.ndarray) -> None:
+    """The lower triangle of ``P`` (n x n) by row blocks into ``out`` (``packed_lower_size``)."""
+    o = 0
+    for r0, r1 in lower_blocks(P.shape[0]):
+        k = (r1 - r0) * r1
+        out[o : o + k].reshape(r1 - r0, r1)[...] = P[r0:r1, :r1]
+        o += k
+
+
+def unpack_lower(packed: np.ndarray | None, P: np.ndarray) -> None:
+    """``P`` (n x n) from its packed lower triangle, mirrored into the upper one; ``packed``
+    None: ``P``'s own lower triangle mirrored."""
+    o = 0
+    for r0, r1 in lower_blocks(P.shape[0]):
+        if packed is not None:
+            k = (r1 - r0) * r1
+            P[r0:r1, :r1] = packed[o : o + k].reshape(r1 - r0, r1)
+            o += k
+        P[:r0, r0:r1] = P[r0:r1, :r0].T
+
+
 @dataclass(slots=True)
 class _Transaction:
     n: int
@@ -72,7 +129,7 @@ class _Transaction:
     blocks: dict
     first: dict
     phi: np.ndarray | None
-    base: np.ndarray  # the covariance buffer at begin(): left intact until commit
+    base: tuple  # the covariance storage and its stride at begin(): left intact until commit
     moved: bool = False  # the live covariance has moved to the other buffer
     vehicle: tuple | None = field(default=None)  # journalled vehicle rows and columns of base
 
@@ -97,8 +154,9 @@ class State:
             raise ValueError(f"max_dim must be at least {N_VEHICLE}")
         self.max_dim = int(max_dim)
         self._x = np.zeros(self.max_dim)
-        self._P = reserved_zeros(self.max_dim, self.max_dim)
-        self._spare: np.ndarray | None = None  # the second buffer (allocated on first use)
+        # The covariance: _P, a (cap x cap) view of the storage _flat (reserved for max_dim).
+        self._use(reserved_zeros(self.max_dim * self.max_dim), capacity(N_VEHICLE, self.max_dim))
+        self._spare: np.ndarray | None = None  # the second storage (allocated on first use)
         self._txn: _Transaction | None = None
         self._x[:N_VEHICLE] = x0
         self._P[:N_VEHICLE, :N_VEHICLE] = P0
@@ -201,6 +259,7 @@ class State:
             raise StateError(f"state full: {self.n} + {size} > max_dim {self.max_dim}")
         if not np.all(np.isfinite(mean)) or not np.all(np.isfinite(G_x)):
             raise StateError(f"block {key!r}: non-finite mean or Jacobian")
+        self._reserve(self.n + size)
         P = self.P
         n = self.n
         idx = np.asarray(idx, dtype=np.intp)
@@ -239,7 +298,8 @@ class State:
         if start < n:
             keep.append((start, n))
         m = sum(e - s for s, e in keep)
-        src, dst = self._rewrite_buffers()
+        cap = self._cap if self._cap - m <= 2 * (capacity(m, self.max_dim) - m) else capacity(m, self.max_dim)
+        src, dst = self._rewrite_buffers(cap)
         x = self._x
         d = 0
         for s, e in keep:
@@ -258,6 +318,9 @@ class State:
                 if d != s:
                     dst[:m, d : d + e - s] = dst[:m, s:e]
                 d += e - s
+            self.n = m
+            if cap != self._cap:
+                self._relayout(cap)
         else:
             di = 0
             for si, ei in keep:
@@ -295,19 +358,20 @@ class State:
             raise StateError("a transaction is already open")
         n = self.n
         self._txn = _Transaction(n, self._x[:n].copy(), dict(self._blocks), dict(self._first),
-                                 None if self._phi is None else self._phi.copy(), self._P)
+                                 None if self._phi is None else self._phi.copy(), (self._flat, self._cap))
 
     def commit(self) -> None:
         txn, self._txn = self._txn, None
         if txn is not None and txn.moved:
-            self._spare = txn.base  # the next transaction's second buffer
+            self._spare = txn.base[0]  # the next transaction's second storage
 
     def rollback(self) -> None:
         txn, self._txn = self._txn, None
         if txn is None:
             raise StateError("no transaction to roll back")
         if txn.moved:
-            self._spare, self._P = self._P, txn.base
+            self._spare = self._flat
+            self._use(*txn.base)
         if txn.vehicle is not None:
             rows, cols = txn.vehicle
             self._P[:N_VEHICLE, : txn.n] = rows
@@ -324,34 +388,74 @@ class State:
         if txn is not None and not txn.moved and txn.vehicle is None:
             txn.vehicle = (self._P[:N_VEHICLE, : txn.n].copy(), self._P[: txn.n, :N_VEHICLE].copy())
 
-    def _rewrite_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+    def _rewrite_buffers(self, cap: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(source, destination) of an O(n^2) rewrite of the live covariance: in place, except
-        for the first one inside a transaction, which writes to the other buffer."""
+        for the first one inside a transaction, which writes to the other storage (with row
+        stride ``cap``, default the current one; in place the stride is left to the caller)."""
         txn = self._txn
         if txn is None or txn.moved:
             return self._P, self._P
         if self._spare is None:
-            self._spare = reserved_zeros(*self._P.shape)
-        src, self._P, self._spare = self._P, self._spare, None
+            self._spare = reserved_zeros(self.max_dim * self.max_dim)
+        src = self._P
+        self._use(self._spare, self._cap if cap is None else cap)
+        self._spare = None
         txn.moved = True
-        # The vehicle rows may have been journalled and changed in place in the old buffer:
+        # The vehicle rows may have been journalled and changed in place in the old storage:
         # that is the source, and its journal restores it on a rollback.
         return src, self._P
 
+    def _use(self, flat: np.ndarray, cap: int) -> None:
+        self._flat, self._cap = flat, cap
+        self._P = flat[: cap * cap].reshape(cap, cap)
+
+    def _reserve(self, m: int, keep: bool = True) -> None:
+        """Room for ``m`` states in the covariance's row stride; ``keep``: move the live block
+        if the stride changes (else its content is about to be overwritten)."""
+        if m <= self._cap:
+            return
+        cap = capacity(m, self.max_dim)
+        if keep:
+            self._relayout(cap)
+        else:
+            self._use(self._flat, cap)
+
+    def _relayout(self, cap: int) -> None:
+        """The live block at row stride ``cap``: in place, or into the other storage if the
+        current one is a transaction's rollback point."""
+        n, old, flat = self.n, self._cap, self._flat
+        txn = self._txn
+        if txn is not None and not txn.moved:
+            src, dst = self._rewrite_buffers(cap)
+            dst[:n, :n] = src[:n, :n]
+            return
+        # Rows move towards their new place from the side that cannot overwrite a row not yet
+        # moved; numpy copes with a row that overlaps its own old place.
+        for i in (range(n - 1, -1, -1) if cap > old else range(n)):
+            flat[i * cap : i * cap + n] = flat[i * old : i * old + n]
+        self._use(flat, cap)
+        if cap < old:
+            release_beyond(flat, n * cap)
+
     def snapshot(self, reuse: "StateSnapshot | None" = None) -> "StateSnapshot":
-        """A copy of the live state (a known-good point to ``restore``, whatever happens since).
+        """A copy of the live state (a known-good point to ``restore``, whatever happens since),
+        the covariance as its lower triangle and the vehicle rows: half a copy, exact because
+        every operation but the vehicle's own prediction keeps the rest exactly symmetric.
         ``reuse``: an older snapshot whose storage is overwritten (it is invalid afterwards), so
         that a periodic copy never holds two copies of P while it is replaced."""
         n = self.n
+        size = packed_lower_size(n)
         buf = None if reuse is None else reuse.buffer
-        if buf is None or buf.size < n * n:
-            buf = np.empty((n + 64) ** 2)  # room for the map to grow between copies
-        P = buf[: n * n].reshape(n, n)
-        np.copyto(P, self._P[:n, :n])
+        if buf is None or buf.size < size:
+            # Room for the map to grow between copies; anonymous memory of its own, returned
+            # to the system when it is replaced (a heap block would stay resident).
+            buf = reserved_zeros(packed_lower_size(n + 64))
+        pack_lower(self._P[:n, :n], buf)
         return StateSnapshot(
             n,
             self._x[:n].copy(),
-            P,
+            buf[:size],
+            self._P[:N_VEHICLE, :n].copy(),
             dict(self._blocks),  # blocks are replaced, never changed in place
             dict(self._first),  # first estimates are replaced, never changed in place
             None if self._phi is None else self._phi.copy(),
@@ -362,12 +466,35 @@ class State:
         if self._txn is not None:
             raise StateError("cannot restore a snapshot inside a transaction")
         n = snap.n
+        self._reserve(n, keep=False)
         self._x[:n] = snap.x
-        self._P[:n, :n] = snap.P
+        unpack_lower(snap.lower, self._P[:n, :n])
+        self._P[:N_VEHICLE, :n] = snap.vehicle_rows
         self.n = n
         self._blocks = dict(snap.blocks)
         self._first = dict(snap.first)
         self._phi = None if snap.phi is None else snap.phi.copy()
+
+    def load(self, x, P, blocks: dict, first: dict, phi) -> None:
+        """Replace the whole state (a checkpoint's, checked by the caller: a symmetric ``P``
+        whose blocks tile ``x``). The state keeps all but the vehicle rows exactly symmetric:
+        those are taken as given, the rest from ``P``'s lower triangle."""
+        if self._txn is not None:
+            raise StateError("cannot load a state inside a transaction")
+        n = len(x)
+        if n > self.max_dim:
+            raise StateError(f"state of {n} exceeds max_dim {self.max_dim}")
+        self._reserve(n, keep=False)
+        self._x[:n] = x
+        live = self._P[:n, :n]
+        for r0, r1 in lower_blocks(n):
+            live[r0:r1, :r1] = P[r0:r1, :r1]
+        unpack_lower(None, live)
+        live[:N_VEHICLE] = P[:N_VEHICLE]
+        self.n = n
+        self._blocks = dict(blocks)
+        self._first = dict(first)
+        self._phi = None if phi is None else np.array(phi, dtype=float)
 
     # --- health ------------------------------------------------------------------------------
     def check_health(self) -> None:
@@ -414,8 +541,17 @@ class State:
 class StateSnapshot:
     n: int
     x: np.ndarray
-    P: np.ndarray
+    lower: np.ndarray  # the covariance's lower triangle (``pack_lower``)
+    vehicle_rows: np.ndarray  # its first N_VEHICLE rows, whole (the vehicle block may be asymmetric)
     blocks: dict
     first: dict
     phi: np.ndarray | None
-    buffer: np.ndarray | None = None  # the storage P is a view of (for reuse)
+    buffer: np.ndarray | None = None  # the storage ``lower`` is a view of (for reuse)
+
+    @property
+    def P(self) -> np.ndarray:
+        """The covariance (a new array)."""
+        P = np.empty((self.n, self.n))
+        unpack_lower(self.lower, P)
+        P[:N_VEHICLE] = self.vehicle_rows
+        return P

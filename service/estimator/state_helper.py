@@ -7,6 +7,7 @@ one place whatever the initializer.
 """
 from __future__ import annotations
 
+import weakref
 from typing import TYPE_CHECKING, Hashable, Sequence
 
 import numpy as np
@@ -21,7 +22,9 @@ if TYPE_CHECKING:  # pragma: no cover
 
 class InitializerPort:
     def __init__(self, filt: "EkfSlam"):
-        self._filt = filt
+        # A proxy: the filter owns its port, and without a reference cycle a dropped filter
+        # (and its covariance) is freed at once, not at the next garbage collection.
+        self._filt = weakref.proxy(filt)
 
     @property
     def t(self) -> float:

@@ -72,6 +72,25 @@ def test_round_trip_is_bit_identical_and_continues_identically(run, tmp_path, in
     assert_same_filter(filt, restored)
 
 
+def test_the_file_written_in_pieces_is_the_plain_msgpack_encoding(run, tmp_path):
+    """The writer streams the covariance's bytes (one copy of P, not four): the file must be
+    byte for byte what packing the whole body at once gives."""
+    import msgpack
+
+    cfg, filt, _ = filter_after(run, 10.0)
+    st = filt.state
+    path = tmp_path / "f.ckpt"
+    checkpoint.write(str(path), filt, cfg.raw, {"wall": 0})
+    data = path.read_bytes()
+    head = msgpack.unpackb(data, raw=False)
+    body = msgpack.unpackb(head["body"], raw=False)
+    assert body["state"]["P"]["data"] == st._P[: st.n, : st.n].astype("<f8").tobytes()
+    assert msgpack.packb(body, use_bin_type=True) == head["body"]
+    whole = {"format": checkpoint.FORMAT, "version": checkpoint.VERSION, "sha256": head["sha256"], "body": head["body"]}
+    assert msgpack.packb(whole, use_bin_type=True) == data == checkpoint.dumps(filt, cfg.raw, {"wall": 0})
+    assert checkpoint.frame(head["body"]) == data
+
+
 def test_engine_restore_reanchors_on_the_first_sample_and_relocalizes(run, tmp_path):
     cfg = make_cfg()
     eng = Engine(cfg, log_interval=1e9)

@@ -197,10 +197,85 @@ def test_a_snapshot_reuses_the_storage_of_the_one_it_replaces():
     st.apply_correction(np.zeros(st.n), np.random.default_rng(0).standard_normal((st.n, 2)) * 0.01)
     x, P = st.x.copy(), st.P.copy()
     new = st.snapshot(reuse=old)
-    assert new.buffer is old.buffer and np.shares_memory(new.P, old.buffer)
+    assert new.buffer is old.buffer and np.shares_memory(new.lower, old.buffer)
     st.remove_many([("b", 0)])
     st.restore(new)
     np.testing.assert_array_equal(st.x, x)
     np.testing.assert_array_equal(st.P, P)
     big = random_state(n_blocks=60, seed=5)
     assert big.snapshot(reuse=new).buffer is not new.buffer  # too small: new storage
+
+
+def test_a_snapshot_is_half_a_copy_and_restores_every_bit_with_an_asymmetric_vehicle_block():
+    st = random_state(n_blocks=150, seed=11, max_dim=400)  # 305 states: several row blocks
+    F = np.eye(N_VEHICLE) + np.random.default_rng(3).standard_normal((N_VEHICLE, N_VEHICLE)) * 0.3
+    st.propagate_vehicle(st.x[:N_VEHICLE], F, np.eye(N_VEHICLE) * 1e-3)
+    st.flush()
+    P = st.P.copy()
+    assert not np.array_equal(P[:N_VEHICLE, :N_VEHICLE], P[:N_VEHICLE, :N_VEHICLE].T)  # F P F^T rounds
+    snap = st.snapshot()
+    assert snap.lower.size + snap.vehicle_rows.size < 0.6 * P.size
+    np.testing.assert_array_equal(snap.P, P)
+    st.apply_correction(np.zeros(st.n), np.random.default_rng(4).standard_normal((st.n, 3)) * 0.01)
+    st.remove_many([("b", k) for k in range(0, 150, 2)])
+    st.restore(snap)
+    assert st.P.tobytes() == P.tobytes()
+
+
+def dense_augment(P, idx, G, noise):
+    """``A P A^T + [0, 0; 0, noise]`` with ``A = [I; G at idx]``, written out."""
+    n, k = P.shape[0], G.shape[0]
+    out = np.zeros((n + k, n + k))
+    out[:n, :n] = P
+    out[n:, :n] = G @ P[idx, :]
+    out[:n, n:] = out[n:, :n].T
+    out[n:, n:] = G @ P[np.ix_(idx, idx)] @ G.T + noise
+    return out
+
+
+def test_the_covariance_follows_the_state_size_across_re_layouts_in_and_out_of_transactions():
+    """The row stride grows with the state (a re-layout every few dozen states) and shrinks
+    after large removals; inside a transaction a re-layout must leave the rollback point intact."""
+    rng = np.random.default_rng(12)
+    st = State(1000, rng.standard_normal(N_VEHICLE), np.eye(N_VEHICLE) * 0.1)
+    caps = {st._cap}
+    grown_in_txn = 0
+    for i in range(220):
+        grows = st.n + 2 > st._cap
+        txn = grows or i % 3 == 1  # every growth inside a transaction, every other one rolled back
+        before = (st.n, st.P.copy(), st._cap)
+        if txn:
+            st.begin()
+        G = rng.standard_normal((2, 3))
+        expected = dense_augment(st.P, list(POSE), G, np.eye(2))
+        st.augment(("b", i), rng.standard_normal(2), list(POSE), G, np.eye(2))
+        np.testing.assert_allclose(st.P, expected, rtol=0, atol=1e-9)
+        grown_in_txn += grows
+        if txn and (grown_in_txn % 2 if grows else i % 2):
+            st.rollback()
+            assert st.n == before[0] and st.P.tobytes() == before[1].tobytes()
+            st.augment(("b", i), rng.standard_normal(2), list(POSE), G, np.eye(2))
+        elif txn:
+            st.commit()
+        caps.add(st._cap)
+        assert st.n <= st._cap <= state_mod.capacity(st.n, st.max_dim)
+    assert len(caps) > 4  # it did re-lay out, up
+    big = st._cap
+    for txn in (False, True):
+        keep = [k for k in st.keys()][: (st.n - N_VEHICLE) // 8]
+        gone = [k for k in st.keys() if k not in keep]
+        idx = np.r_[np.arange(N_VEHICLE), np.concatenate([st.block(k).indices for k in keep])]
+        expected = st.P[np.ix_(idx, idx)]
+        if txn:
+            st.begin()
+        st.remove_many(gone)
+        if txn:
+            st.commit()
+        np.testing.assert_array_equal(st.P, expected)
+        assert st._cap < big  # and down
+        for k in keep[:3]:
+            np.testing.assert_array_equal(st.cov(k), expected[st.block(k).offset:][:2, st.block(k).offset:][:, :2])
+        # grow back for the second round
+        for i in range(220, 400):
+            st.augment(("c", txn, i), rng.standard_normal(2), list(POSE), rng.standard_normal((2, 3)), np.eye(2))
+        big = st._cap
