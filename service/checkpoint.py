@@ -57,23 +57,24 @@ def _opt_arr(a):
 
 class _Raw:
     """A large array's bytes, packed as msgpack bin without copying them again: ``_chunks``
-    writes them as they are. Holds its own copy (the filter goes on while a thread writes)."""
+    writes them as they are. The array must be the checkpoint's own (the filter goes on while
+    a thread writes)."""
 
-    def __init__(self, a):
-        from .estimator.state import reserved_zeros
-
-        # Anonymous memory of its own: returned to the system when the write is done, not
-        # left in the allocator's heap.
-        self.array = reserved_zeros(a.size).reshape(a.shape)
-        np.copyto(self.array, a)
-        self.bytes = memoryview(self.array).cast("B")
+    def __init__(self, a: np.ndarray):
+        self.array = a
+        self.bytes = memoryview(a).cast("B")
 
 
-def _raw_arr(a) -> dict:
-    a = np.asarray(a)
+def _covariance_arr(st) -> dict:
+    """The state's full covariance, in a copy of its own in anonymous memory (returned to the
+    system when the write is done, not left in the allocator's heap)."""
+    from .estimator.state import reserved_zeros
+
+    n = st.n
+    P = st.covariance(out=reserved_zeros(n * n).reshape(n, n))
     if sys.byteorder != "little":  # pragma: no cover - the format is little-endian
-        return _arr(a)
-    return {"shape": list(a.shape), "data": _Raw(a)}
+        return _arr(P)
+    return {"shape": [n, n], "data": _Raw(P)}
 
 
 def _bin_header(size: int) -> bytes:
@@ -186,7 +187,7 @@ def encode_chunks(source, config_raw: dict, meta: dict | None = None) -> list:
         "state": {
             "n": int(n),
             "x": _arr(st._x[:n]),
-            "P": _raw_arr(st._P[:n, :n]),
+            "P": _covariance_arr(st),
             "phi": _opt_arr(st._phi),
             "blocks": [[_key(k), int(b.offset), int(b.size), _arr(st._first[k])] for k, b in st._blocks.items()],
         },

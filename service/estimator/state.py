@@ -12,11 +12,18 @@ is not touched per IMU sample: the product ``Phi`` of the vehicle transition mat
 accumulated and applied once, when anything next reads the covariance (exact, because the map
 is static and process noise enters only the vehicle block).
 
+The storage holds the covariance as its lower triangle plus the vehicle rows: element (i, j) is
+at ``[i, j]`` if ``i < N_VEHICLE`` or ``i >= j``, else at ``[j, i]``; the map's upper triangle is
+never read (stale). A correction writes half the matrix, and the upper pages of a row are not
+made resident. The vehicle rows are kept whole because the vehicle block itself may be
+asymmetric by rounding (``F P F^T`` after a prediction), as the arithmetic always had it; the
+rest is exactly symmetric. Readers get symmetric values: ``P`` (a full copy), ``columns``,
+``sub_cov``, ``cov``.
+
 Transactions (``begin``/``commit``/``rollback``) make an update all-or-nothing without copying the
 covariance: the first O(n^2) rewrite inside a transaction (a correction, a removal) writes its
 result into a second buffer, so the one it read stays intact as the rollback point; smaller
-in-place changes (the vehicle rows, appended blocks) are journalled. A correction touches each
-element once: the lower triangle in row blocks, mirrored to the upper one (exactly symmetric).
+in-place changes (the vehicle rows, appended blocks) are journalled.
 """
 from __future__ import annotations
 
@@ -72,18 +79,17 @@ def capacity(n: int, max_dim: int) -> int:
 UPDATE_BLOCK = 128
 
 
-def symmetric_downdate(src: np.ndarray, W: np.ndarray, dst: np.ndarray) -> None:
-    """``dst = src - W W^T`` for a symmetric ``src`` (``dst`` may be ``src``): the lower triangle
-    by row blocks (a strip by gemm, the diagonal block by numpy's syrk, which is symmetric), then
-    each strip is mirrored into the upper triangle. Every element is read and written once, and
-    the result is exactly symmetric."""
+def lower_downdate(src: np.ndarray, W: np.ndarray, dst: np.ndarray) -> None:
+    """The lower triangle of ``dst = src - W W^T`` from that of ``src`` (``dst`` may be
+    ``src``), by row blocks: a strip by gemm, the diagonal block whole by numpy's syrk (which is
+    symmetric). Each element of the triangle is read and written once; the upper triangle
+    outside the diagonal blocks is not touched."""
     n = src.shape[0]
     for r0 in range(0, n, UPDATE_BLOCK):
         r1 = min(n, r0 + UPDATE_BLOCK)
         Wb = W[r0:r1]
         if r0:
             np.subtract(src[r0:r1, :r0], Wb @ W[:r0].T, out=dst[r0:r1, :r0])
-            dst[:r0, r0:r1] = dst[r0:r1, :r0].T
         np.subtract(src[r0:r1, r0:r1], Wb @ Wb.T, out=dst[r0:r1, r0:r1])
 
 
@@ -110,16 +116,24 @@ def pack_lower(P: np.ndarray, out: np.ndarray) -> None:
         o += k
 
 
-def unpack_lower(packed: np.ndarray | None, P: np.ndarray) -> None:
-    """``P`` (n x n) from its packed lower triangle, mirrored into the upper one; ``packed``
-    None: ``P``'s own lower triangle mirrored."""
+def unpack_lower(packed: np.ndarray, P: np.ndarray) -> None:
+    """The lower triangle of ``P`` (n x n) from its packed form."""
     o = 0
     for r0, r1 in lower_blocks(P.shape[0]):
-        if packed is not None:
-            k = (r1 - r0) * r1
-            P[r0:r1, :r1] = packed[o : o + k].reshape(r1 - r0, r1)
-            o += k
+        k = (r1 - r0) * r1
+        P[r0:r1, :r1] = packed[o : o + k].reshape(r1 - r0, r1)
+        o += k
+
+
+def fill_upper(P: np.ndarray, vehicle_rows: np.ndarray) -> None:
+    """A full covariance from the state's storage form in ``P`` (n x n): the lower triangle
+    mirrored into the upper one, then the vehicle rows as they are."""
+    for r0, r1 in lower_blocks(P.shape[0]):
+        d = P[r0:r1, r0:r1]
+        iu = np.triu_indices(r1 - r0, 1)
+        d[iu] = d.T[iu]
         P[:r0, r0:r1] = P[r0:r1, :r0].T
+    P[:N_VEHICLE] = vehicle_rows
 
 
 @dataclass(slots=True)
@@ -172,9 +186,45 @@ class State:
 
     @property
     def P(self) -> np.ndarray:
-        """The live covariance (a view); pending prediction is applied first."""
+        """The covariance, a full symmetric copy (O(n^2): for tests and tools, not per frame);
+        pending prediction is applied first."""
         self.flush()
-        return self._P[: self.n, : self.n]
+        return self.covariance()
+
+    def covariance(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The covariance as it stands (no pending prediction applied), written into ``out``
+        (n x n) or a new array."""
+        n = self.n
+        out = np.empty((n, n)) if out is None else out
+        for r0, r1 in lower_blocks(n):
+            out[r0:r1, :r1] = self._P[r0:r1, :r1]
+        fill_upper(out, self._P[:N_VEHICLE, :n])
+        return out
+
+    def columns(self, cols) -> np.ndarray:
+        """``P[:, cols]`` (n x k, a copy); pending prediction is applied first."""
+        self.flush()
+        n = self.n
+        cols = np.asarray(cols, dtype=np.intp)
+        out = self._P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
+        for k, c in enumerate(cols.tolist()):
+            if c > N_VEHICLE:
+                out[N_VEHICLE:c, k] = self._P[c, N_VEHICLE:c]
+        return out
+
+    def _rows(self, idx: np.ndarray) -> np.ndarray:
+        """``P[idx, :]`` (k x n, a copy) of the stored triangle, as it stands."""
+        n = self.n
+        out = self._P[idx, :n]
+        for k, i in enumerate(idx.tolist()):
+            if i >= N_VEHICLE:
+                out[k, i + 1 : n] = self._P[i + 1 : n, i]
+        return out
+
+    def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """Covariance elements at index arrays ``I``, ``J`` (broadcast), from the storage."""
+        here = (I < N_VEHICLE) | (I >= J)
+        return self._P[np.where(here, I, J), np.where(here, J, I)]
 
     @property
     def P_vehicle(self) -> np.ndarray:
@@ -203,10 +253,9 @@ class State:
         return self._first[key]
 
     def cov(self, key: Hashable) -> np.ndarray:
-        """A non-vehicle block's own covariance (a view). Prediction does not touch it, so
+        """A non-vehicle block's own covariance (a copy). Prediction does not touch it, so
         reading it applies nothing: reads never change the filter's arithmetic."""
-        b = self.block(key)
-        return self._P[b.offset : b.offset + b.size, b.offset : b.offset + b.size]
+        return self.sub_cov(self.block(key).indices)
 
     def sub_cov(self, idx) -> np.ndarray:
         """The joint covariance of the states ``idx`` (a copy); applies pending prediction only
@@ -214,14 +263,14 @@ class State:
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._P[np.ix_(idx, idx)]
+        return self._symmetric_at(idx[:, None], idx[None, :])
 
     def sub_covs(self, idx) -> np.ndarray:
         """``sub_cov`` of each row of ``idx`` (k, m), as one (k, m, m) array of copies."""
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._P[idx[:, :, None], idx[:, None, :]]
+        return self._symmetric_at(idx[:, :, None], idx[:, None, :])
 
     # --- prediction --------------------------------------------------------------------------
     def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:
@@ -260,16 +309,16 @@ class State:
         if not np.all(np.isfinite(mean)) or not np.all(np.isfinite(G_x)):
             raise StateError(f"block {key!r}: non-finite mean or Jacobian")
         self._reserve(self.n + size)
-        P = self.P
+        self.flush()
         n = self.n
         idx = np.asarray(idx, dtype=np.intp)
-        cross = G_x @ P[idx, :]  # (size, n)
+        cross = G_x @ self._rows(idx)  # (size, n)
         new = cross[:, idx] @ G_x.T
         if noise_cov is not None:
             new = new + noise_cov
         o = n
         self._P[o : o + size, :n] = cross
-        self._P[:n, o : o + size] = cross.T
+        self._P[:N_VEHICLE, o : o + size] = cross[:, :N_VEHICLE].T
         self._P[o : o + size, o : o + size] = 0.5 * (new + new.T)
         self._x[o : o + size] = mean
         self.n = n + size
@@ -326,7 +375,10 @@ class State:
             for si, ei in keep:
                 dj = 0
                 for sj, ej in keep:
-                    dst[di : di + ei - si, dj : dj + ej - sj] = src[si:ei, sj:ej]
+                    if sj < ei:  # at or below the diagonal
+                        dst[di : di + ei - si, dj : dj + ej - sj] = src[si:ei, sj:ej]
+                    elif si < N_VEHICLE:  # above it: only the vehicle rows are stored
+                        dst[di:N_VEHICLE, dj : dj + ej - sj] = src[si:N_VEHICLE, sj:ej]
                     dj += ej - sj
                 di += ei - si
         self.n = m
@@ -344,11 +396,12 @@ class State:
 
     def apply_correction(self, dx: np.ndarray, W: np.ndarray) -> None:
         """``x += dx``; ``P -= W W^T`` (the rank-m EKF covariance change, ``W = P H^T L^-T`` with
-        ``L L^T = S``), exactly symmetric."""
+        ``L L^T = S``): its lower triangle, and the vehicle rows from their columns."""
         n = self.n
         self.flush()
         src, dst = self._rewrite_buffers()
-        symmetric_downdate(src[:n, :n], W, dst[:n, :n])
+        lower_downdate(src[:n, :n], W, dst[:n, :n])
+        dst[:N_VEHICLE, N_VEHICLE:n] = dst[N_VEHICLE:n, :N_VEHICLE].T
         self._x[:n] += dx
 
     # --- transactions ------------------------------------------------------------------------
@@ -439,8 +492,7 @@ class State:
 
     def snapshot(self, reuse: "StateSnapshot | None" = None) -> "StateSnapshot":
         """A copy of the live state (a known-good point to ``restore``, whatever happens since),
-        the covariance as its lower triangle and the vehicle rows: half a copy, exact because
-        every operation but the vehicle's own prediction keeps the rest exactly symmetric.
+        the covariance as it is stored (its lower triangle and the vehicle rows): half a copy.
         ``reuse``: an older snapshot whose storage is overwritten (it is invalid afterwards), so
         that a periodic copy never holds two copies of P while it is replaced."""
         n = self.n
@@ -477,8 +529,8 @@ class State:
 
     def load(self, x, P, blocks: dict, first: dict, phi) -> None:
         """Replace the whole state (a checkpoint's, checked by the caller: a symmetric ``P``
-        whose blocks tile ``x``). The state keeps all but the vehicle rows exactly symmetric:
-        those are taken as given, the rest from ``P``'s lower triangle."""
+        whose blocks tile ``x``): its lower triangle and its vehicle rows (see the module's
+        docstring)."""
         if self._txn is not None:
             raise StateError("cannot load a state inside a transaction")
         n = len(x)
@@ -489,7 +541,6 @@ class State:
         live = self._P[:n, :n]
         for r0, r1 in lower_blocks(n):
             live[r0:r1, :r1] = P[r0:r1, :r1]
-        unpack_lower(None, live)
         live[:N_VEHICLE] = P[:N_VEHICLE]
         self.n = n
         self._blocks = dict(blocks)
@@ -517,7 +568,7 @@ class State:
             raise StateError("non-finite vehicle cross-covariance")
         offs = np.array([b.offset for b in self._blocks.values() if b.size == 2], dtype=np.intp)
         if offs.size:
-            det = d[offs] * d[offs + 1] - P[offs, offs + 1] * P[offs + 1, offs]
+            det = d[offs] * d[offs + 1] - P[offs + 1, offs] * P[offs + 1, offs]
             if np.any(~(det > 0.0)):
                 raise StateError("a landmark covariance is not positive definite")
 
@@ -553,5 +604,5 @@ class StateSnapshot:
         """The covariance (a new array)."""
         P = np.empty((self.n, self.n))
         unpack_lower(self.lower, P)
-        P[:N_VEHICLE] = self.vehicle_rows
+        fill_upper(P, self.vehicle_rows)
         return P

@@ -3,8 +3,8 @@
 A row is one scalar bearing whose Jacobian is non-zero only at a few state indices. The frame's
 rows are gated one by one on their marginal innovation variance, then the accepted ones are
 fused together: ``PHt = P[:, idx] H^T`` is O(n k) and the covariance change is the rank-m
-``P -= W W^T`` with ``W = PHt L^-T`` (``L L^T = S``), applied to one triangle and mirrored,
-so a frame costs O(n^2 m), never O(n^3), and touches each covariance element once.
+``P -= W W^T`` with ``W = PHt L^-T`` (``L L^T = S``), applied to the one triangle the state
+stores, so a frame costs O(n^2 m), never O(n^3), and touches half the covariance once.
 """
 from __future__ import annotations
 
@@ -47,7 +47,6 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     """Gate and fuse ``rows`` jointly; the state is changed only if every check has passed."""
     if not rows:
         return []
-    P = state.P
     n = state.n
     m = len(rows)
     # Dense-in-columns H restricted to the union of touched indices.
@@ -56,7 +55,7 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     row_of = np.repeat(np.arange(m), [len(r.idx) for r in rows])
     H = np.zeros((m, cols.size))
     np.add.at(H, (row_of, where.reshape(-1)), np.concatenate([r.H for r in rows]))
-    PHt = P[:, cols] @ H.T  # (n, m)
+    PHt = state.columns(cols) @ H.T  # (n, m)
     S = H @ PHt[cols, :]
     S[np.diag_indices(m)] += [r.R for r in rows]
     var = np.diag(S).copy()

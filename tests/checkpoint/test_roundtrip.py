@@ -18,7 +18,7 @@ def assert_same_filter(a, b):
     sa, sb = a.state, b.state
     assert sa.n == sb.n and a.t == b.t
     assert sa._x[: sa.n].tobytes() == sb._x[: sb.n].tobytes()
-    assert sa._P[: sa.n, : sa.n].tobytes() == sb._P[: sb.n, : sb.n].tobytes()  # bit-identical, raw
+    assert sa.covariance().tobytes() == sb.covariance().tobytes()  # bit-identical, unflushed
     assert (sa._phi is None) == (sb._phi is None)
     if sa._phi is not None:
         assert sa._phi.tobytes() == sb._phi.tobytes()
@@ -84,7 +84,7 @@ def test_the_file_written_in_pieces_is_the_plain_msgpack_encoding(run, tmp_path)
     data = path.read_bytes()
     head = msgpack.unpackb(data, raw=False)
     body = msgpack.unpackb(head["body"], raw=False)
-    assert body["state"]["P"]["data"] == st._P[: st.n, : st.n].astype("<f8").tobytes()
+    assert body["state"]["P"]["data"] == st.covariance().astype("<f8").tobytes()
     assert msgpack.packb(body, use_bin_type=True) == head["body"]
     whole = {"format": checkpoint.FORMAT, "version": checkpoint.VERSION, "sha256": head["sha256"], "body": head["body"]}
     assert msgpack.packb(whole, use_bin_type=True) == data == checkpoint.dumps(filt, cfg.raw, {"wall": 0})

@@ -10,7 +10,7 @@ import pytest
 from service.estimator import state as state_mod
 from service.estimator.filter import EkfSlam, FilterConfig
 from service.estimator.initializers import make_initializer
-from service.estimator.state import State, StateError, symmetric_downdate
+from service.estimator.state import State, StateError, lower_downdate
 from service.estimator.triangulation import intersect
 from service.estimator.vehicle import N_VEHICLE, POSE
 from service.samples import BearingFrame, ImuSample
@@ -27,17 +27,53 @@ def random_state(n_blocks=12, size=2, seed=0, max_dim=200):
 
 @pytest.mark.parametrize("n", [7, 128, 300])
 @pytest.mark.parametrize("in_place", [True, False])
-def test_symmetric_downdate_is_the_rank_m_update_and_exactly_symmetric(n, in_place):
+def test_lower_downdate_is_the_rank_m_update_on_the_lower_triangle_and_reads_nothing_above(n, in_place):
     rng = np.random.default_rng(n)
     A = rng.standard_normal((n, n))
     P = A @ A.T + n * np.eye(n)
     W = rng.standard_normal((n, 9))
     expected = P - W @ W.T
-    src = P.copy()
+    src = np.tril(P) + np.triu(np.full((n, n), np.nan), 1)  # the upper triangle is stale
     dst = src if in_place else np.full((n, n), np.nan)
-    symmetric_downdate(src, W, dst)
-    np.testing.assert_allclose(dst, expected, rtol=0, atol=1e-12 * np.abs(P).max())
-    assert np.array_equal(dst, dst.T)
+    lower_downdate(src, W, dst)
+    low = np.tril_indices(n)
+    np.testing.assert_allclose(dst[low], expected[low], rtol=0, atol=1e-12 * np.abs(P).max())
+    for r0 in range(0, n, state_mod.UPDATE_BLOCK):  # each diagonal block whole and symmetric
+        d = np.tril(dst[r0 : r0 + state_mod.UPDATE_BLOCK, r0 : r0 + state_mod.UPDATE_BLOCK])
+        assert np.all(np.isfinite(d))
+
+
+def test_every_reader_sees_the_symmetric_covariance_the_upper_triangle_is_never_read():
+    st = random_state(n_blocks=80, seed=13, max_dim=400)  # 165 states: two update blocks
+    F = np.eye(N_VEHICLE) + np.random.default_rng(1).standard_normal((N_VEHICLE, N_VEHICLE)) * 0.2
+    st.propagate_vehicle(st.x[:N_VEHICLE], F, np.eye(N_VEHICLE) * 1e-3)
+    st.flush()
+    P = st.P
+    n = st.n
+    iu = np.triu_indices(n, 1)
+    poison = iu[0] >= N_VEHICLE  # the map's upper triangle: stale storage
+    st._P[iu[0][poison], iu[1][poison]] = np.nan
+    np.testing.assert_array_equal(st.P, P)
+    cols = [0, 3, 40, 41, 160]
+    np.testing.assert_array_equal(st.columns(cols), P[:, cols])
+    idx = np.array([[1, 7, 8, 100], [150, 3, 20, 21]])
+    np.testing.assert_array_equal(st.sub_covs(idx), np.stack([P[np.ix_(i, i)] for i in idx]))
+    np.testing.assert_array_equal(st.cov(("b", 30)), P[65:67, 65:67])
+    st.check_health()
+    rng = np.random.default_rng(2)
+    G = rng.standard_normal((2, 6))
+    ref = dense_augment(P, [3, 4, 60, 61, 62, 140], G, np.eye(2))
+    st.augment("new", [0.0, 0.0], [3, 4, 60, 61, 62, 140], G, np.eye(2))
+    np.testing.assert_allclose(st.P, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    W = rng.standard_normal((st.n, 4)) * 0.01
+    st.apply_correction(np.zeros(st.n), W)
+    ref = ref - W @ W.T
+    np.testing.assert_allclose(st.P, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    st.remove_many([("b", 2), ("b", 50)])
+    keep = np.r_[0:9, 11:105, 107:st.n + 4]
+    Pr = st.P
+    np.testing.assert_array_equal(Pr[N_VEHICLE:], Pr[:, N_VEHICLE:].T)  # all but the vehicle block
+    np.testing.assert_allclose(Pr, ref[np.ix_(keep, keep)], rtol=0, atol=1e-12 * np.abs(ref).max())
 
 
 def test_a_rollback_restores_every_bit_after_flush_update_augment_and_removal():
@@ -184,7 +220,8 @@ def test_block_size_does_not_change_the_update():
         old, state_mod.UPDATE_BLOCK = state_mod.UPDATE_BLOCK, block
         try:
             P = st.P.copy()
-            symmetric_downdate(P, W, P)
+            lower_downdate(P, W, P)
+            P = np.tril(P) + np.tril(P, -1).T
         finally:
             state_mod.UPDATE_BLOCK = old
         out.append(P)
