@@ -355,32 +355,18 @@ class State:
             if d != s:
                 x[d : d + e - s] = x[s:e]
             d += e - s
-        if src is dst:
-            # In place: rows up, then columns left; numpy copes with overlapping slices.
-            d = 0
-            for s, e in keep:
-                if d != s:
-                    dst[d : d + e - s, :n] = src[s:e, :n]
-                d += e - s
-            d = 0
-            for s, e in keep:
-                if d != s:
-                    dst[:m, d : d + e - s] = dst[:m, s:e]
-                d += e - s
+        kept = np.concatenate([np.arange(s, e) for s, e in keep])
+        # Row blocks of the stored triangle gathered in order: a new row is never below its old
+        # one, and each block's source is copied out before it is written, so this holds in
+        # place too, where the rows before the first removed block stay as they are.
+        first = gone[0][1].offset if src is dst else 0
+        for r0 in range(first, m, PACK_BLOCK):
+            r1 = min(m, r0 + PACK_BLOCK)
+            dst[r0:r1, :r1] = src[np.ix_(kept[r0:r1], kept[:r1])]
+        dst[:N_VEHICLE, :m] = src[:N_VEHICLE, kept]
+        if src is dst and cap != self._cap:
             self.n = m
-            if cap != self._cap:
-                self._relayout(cap)
-        else:
-            di = 0
-            for si, ei in keep:
-                dj = 0
-                for sj, ej in keep:
-                    if sj < ei:  # at or below the diagonal
-                        dst[di : di + ei - si, dj : dj + ej - sj] = src[si:ei, sj:ej]
-                    elif si < N_VEHICLE:  # above it: only the vehicle rows are stored
-                        dst[di:N_VEHICLE, dj : dj + ej - sj] = src[si:N_VEHICLE, sj:ej]
-                    dj += ej - sj
-                di += ei - si
+            self._relayout(cap)
         self.n = m
         removed = {k for k, _ in gone}
         for k in removed:
@@ -480,12 +466,15 @@ class State:
         txn = self._txn
         if txn is not None and not txn.moved:
             src, dst = self._rewrite_buffers(cap)
-            dst[:n, :n] = src[:n, :n]
+            for r0, r1 in lower_blocks(n):
+                dst[r0:r1, :r1] = src[r0:r1, :r1]
+            dst[:N_VEHICLE, :n] = src[:N_VEHICLE, :n]
             return
-        # Rows move towards their new place from the side that cannot overwrite a row not yet
-        # moved; numpy copes with a row that overlaps its own old place.
+        # Rows (their stored part) move towards their new place from the side that cannot
+        # overwrite a row not yet moved; numpy copes with a row that overlaps its old place.
         for i in (range(n - 1, -1, -1) if cap > old else range(n)):
-            flat[i * cap : i * cap + n] = flat[i * old : i * old + n]
+            k = n if i < N_VEHICLE else i + 1
+            flat[i * cap : i * cap + k] = flat[i * old : i * old + k]
         self._use(flat, cap)
         if cap < old:
             release_beyond(flat, n * cap)
