@@ -56,25 +56,35 @@ def _opt_arr(a):
 
 
 class _Raw:
-    """A large array's bytes, packed as msgpack bin without copying them again: ``_chunks``
-    writes them as they are. The array must be the checkpoint's own (the filter goes on while
-    a thread writes)."""
+    """The full covariance's bytes, packed as msgpack bin without building them whole: made
+    a block of rows at a time from a snapshot of the state (its lower triangle, half a copy,
+    the checkpoint's own while a thread writes), each time they are read."""
 
-    def __init__(self, a: np.ndarray):
-        self.array = a
-        self.bytes = memoryview(a).cast("B")
+    def __init__(self, snap):
+        self.snap = snap
+
+    def __len__(self) -> int:
+        return 8 * self.snap.n * self.snap.n
+
+    def parts(self):
+        for _, _, rows in self.snap.row_blocks():
+            yield memoryview(np.ascontiguousarray(rows, dtype="<f8")).cast("B")
+
+
+def _parts(piece):
+    """A piece's bytes in parts; a ``_Raw`` part is valid only until the next is made."""
+    return piece.parts() if isinstance(piece, _Raw) else (piece,)
+
+
+def _join(pieces) -> bytes:
+    return b"".join(bytes(p) for c in pieces for p in _parts(c))
 
 
 def _covariance_arr(st) -> dict:
-    """The state's full covariance, in a copy of its own in anonymous memory (returned to the
-    system when the write is done, not left in the allocator's heap)."""
-    from .estimator.state import reserved_zeros
-
     n = st.n
-    P = st.covariance(out=reserved_zeros(n * n).reshape(n, n))
     if sys.byteorder != "little":  # pragma: no cover - the format is little-endian
-        return _arr(P)
-    return {"shape": [n, n], "data": _Raw(P)}
+        return _arr(st.covariance())
+    return {"shape": [n, n], "data": _Raw(st.snapshot())}
 
 
 def _bin_header(size: int) -> bytes:
@@ -92,7 +102,7 @@ def _has_raw(v) -> bool:
 def _chunks(obj, packer, out: list) -> list:
     """``obj`` as msgpack, in pieces: exactly ``packb(obj)`` with each ``_Raw`` as bin."""
     if isinstance(obj, _Raw):
-        out += [_bin_header(len(obj.bytes)), obj.bytes]
+        out += [_bin_header(len(obj)), obj]
     elif isinstance(obj, dict) and _has_raw(obj):
         out.append(packer.pack_map_header(len(obj)))
         for k, v in obj.items():
@@ -159,12 +169,12 @@ def _filter_of(source):
 def encode_body(source, config_raw: dict, meta: dict | None = None) -> bytes:
     """The body of a checkpoint of ``source`` (an Engine or an EkfSlam), as msgpack bytes.
     Reads the filter only: its arithmetic afterwards is unchanged (no pending Phi is applied)."""
-    return b"".join(encode_chunks(source, config_raw, meta))
+    return _join(encode_chunks(source, config_raw, meta))
 
 
 def encode_chunks(source, config_raw: dict, meta: dict | None = None) -> list:
-    """``encode_body`` in pieces that hold one copy of the covariance (not the four that
-    packing it whole would make at once)."""
+    """``encode_body`` in pieces that hold half a copy of the covariance (packing it whole
+    would make four at once)."""
     filt = _filter_of(source)
     st = filt.state
     n = st.n
@@ -201,14 +211,15 @@ def encode_chunks(source, config_raw: dict, meta: dict | None = None) -> list:
 
 def frame(body: bytes) -> bytes:
     """The file's bytes for a body: the versioned header, the checksum and the body."""
-    return b"".join(frame_chunks([body]))
+    return _join(frame_chunks([body]))
 
 
 def frame_chunks(body: list) -> list:
     """``frame`` of a body given in pieces, in pieces (the body's are not copied)."""
     digest = hashlib.sha256()
     for c in body:
-        digest.update(c)
+        for p in _parts(c):
+            digest.update(p)
     size = sum(len(c) for c in body)
     pk = msgpack.Packer(use_bin_type=True)
     head = [pk.pack_map_header(4), pk.pack("format"), pk.pack(FORMAT), pk.pack("version"), pk.pack(VERSION),
@@ -217,7 +228,7 @@ def frame_chunks(body: list) -> list:
 
 
 def dumps(source, config_raw: dict, meta: dict | None = None) -> bytes:
-    return b"".join(frame_chunks(encode_chunks(source, config_raw, meta)))
+    return _join(frame_chunks(encode_chunks(source, config_raw, meta)))
 
 
 def write_bytes(path: str, data) -> int:
@@ -231,9 +242,10 @@ def write_bytes(path: str, data) -> int:
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
         for piece in pieces:
-            view = memoryview(piece)
-            while view:
-                view = view[os.write(fd, view):]
+            for part in _parts(piece):
+                view = memoryview(part)
+                while view:
+                    view = view[os.write(fd, view):]
         os.fsync(fd)
     finally:
         os.close(fd)

@@ -595,3 +595,24 @@ class StateSnapshot:
         unpack_lower(self.lower, P)
         fill_upper(P, self.vehicle_rows)
         return P
+
+    def row_blocks(self):
+        """The covariance's rows, whole, a block of rows at a time: ``(r0, r1, rows)`` with
+        ``rows`` (r1 - r0, n) a buffer reused for the next block (to write out, not to keep)."""
+        n = self.n
+        blocks, o = [], 0
+        for r0, r1 in lower_blocks(n):
+            blocks.append((r0, r1, self.lower[o : o + (r1 - r0) * r1].reshape(r1 - r0, r1)))
+            o += (r1 - r0) * r1
+        buf = np.empty((PACK_BLOCK, n))
+        for i, (r0, r1, low) in enumerate(blocks):
+            rows = buf[: r1 - r0]
+            rows[:, :r1] = low
+            d = rows[:, r0:r1]
+            iu = np.triu_indices(r1 - r0, 1)
+            d[iu] = d.T[iu]
+            for b0, b1, later in blocks[i + 1 :]:
+                rows[:, b0:b1] = later[:, r0:r1].T
+            if r0 < N_VEHICLE:
+                rows[: N_VEHICLE - r0] = self.vehicle_rows[r0:]
+            yield r0, r1, rows
