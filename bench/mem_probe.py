@@ -98,7 +98,7 @@ def child(path: str, seconds: float, checkpoint_every: float, n: int) -> None:
             engine.ingest("bearings", protocol.pack({"t": t, "pan": 0.0, "obs": obs}))
         if writer is not None and writer.maybe_write(t - t0, engine):
             writer._thread.join()
-            report(f"checkpoint written at {t - t0:5.2f} s of data")
+            report(f"checkpoint at {t - t0:5.2f} s (encode {writer.encode_ms:.0f} ms)")
         if i in marks:
             report(f"{(i + 1) / ps.IMU_HZ:5.2f} s of data, {engine.filt.counters['frames']} frames")
     print(f"landmarks {len(engine.filt.landmarks)}, state {engine.filt.state.n}, "

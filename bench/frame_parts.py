@@ -1,0 +1,86 @@
+"""Where a frame's time goes, part by part, without a profiler's overhead.
+
+The kernel benchmark's two frames (bench/perf_kernels.py: 10 mapped bearings, and the same
+frame plus the bearing that initializes a candidate) on the scene of N landmarks, each call on
+the same restored state; the filter's parts are wrapped with a clock (nested parts are counted
+in their parent too) and each part's median and minimum per frame are printed, in ms.
+
+    .venv/bin/python bench/frame_parts.py [--landmarks 25] [--reps 300]
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import numpy as np  # noqa: E402
+
+import perf_kernels as pk  # noqa: E402
+import perf_scene as ps  # noqa: E402
+from service.estimator import filter as filter_mod  # noqa: E402
+from service.estimator import state as state_mod  # noqa: E402
+from service.estimator.initializers import delayed  # noqa: E402
+
+#: (owner, method, label): the parts timed; indented labels are inside the one above.
+PARTS = [
+    (filter_mod.EkfSlam, "update", "frame"),
+    (filter_mod.EkfSlam, "_save", "rollback point (initializer copy, counters)"),
+    (filter_mod.EkfSlam, "bearing_row", "bearing rows"),
+    (filter_mod.EkfSlam, "fuse", "fuse"),
+    (state_mod.State, "columns", "  P[:, cols]"),
+    (state_mod.State, "apply_correction", "  the downdate"),
+    (delayed.DelayedInitializer, "process", "initializer"),
+    (delayed.DelayedInitializer, "_pairs", "  pairs scored"),
+    (state_mod.State, "augment", "  new landmark (augment)"),
+    (state_mod.State, "remove_many", "  clones removed"),
+    (state_mod.State, "check_health", "health check"),
+]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--landmarks", type=int, default=25)
+    ap.add_argument("--reps", type=int, default=300)
+    a = ap.parse_args()
+    scene = ps.build(a.landmarks, 0)
+    filt = scene.filt
+    snap, init_frame, frame = pk.prepare_initializing_frame(scene)
+    spent: collections.Counter = collections.Counter()
+
+    def clocked(fn, label):
+        def call(*args, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kw)
+            finally:
+                spent[label] += time.perf_counter() - t0
+        return call
+
+    for owner, name, label in PARTS:
+        setattr(owner, name, clocked(getattr(owner, name), label))
+    print(f"{a.landmarks} landmarks, state {filt.state.n}, {a.reps} calls each; ms per frame, median (minimum)")
+    for which, fr in (("ordinary frame", frame), ("initializing frame", init_frame)):
+        per: dict[str, list[float]] = collections.defaultdict(list)
+        for _ in range(a.reps):
+            filt.restore(snap)
+            spent.clear()
+            filt.update(fr)
+            for label in (p[2] for p in PARTS):
+                per[label].append(spent[label])
+        print(which)
+        for label in (p[2] for p in PARTS):
+            v = np.array(per[label]) * 1e3
+            if v.max() > 0:
+                print(f"  {label:<46} {np.median(v):7.3f} ({v.min():.3f})")
+
+
+if __name__ == "__main__":
+    main()
