@@ -281,10 +281,8 @@ class EkfSlam:
 
     def landmark_estimates(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Mapped landmarks: id -> (mean (2,), covariance (2, 2)), copies."""
-        return {
-            lid: (self.state.mean(key).copy(), self.state.cov(key).copy())
-            for lid, key in self.landmarks.items()
-        }
+        means, covs = self.state.means_covs(self.landmarks.values())
+        return {lid: (means[i], covs[i]) for i, lid in enumerate(self.landmarks)}
 
     def pending(self) -> list[Pending]:
         return self.initializer.pending(self.port)

@@ -255,7 +255,22 @@ class State:
     def cov(self, key: Hashable) -> np.ndarray:
         """A non-vehicle block's own covariance (a copy). Prediction does not touch it, so
         reading it applies nothing: reads never change the filter's arithmetic."""
-        return self.sub_cov(self.block(key).indices)
+        b = self.block(key)
+        o, k = b.offset, b.size
+        c = self._P[o : o + k, o : o + k].copy()
+        for i in range(k - 1):  # a few elements: cheaper than any vectorized mirror
+            c[i, i + 1 :] = c[i + 1 :, i]
+        return c
+
+    def means_covs(self, keys) -> tuple[np.ndarray, np.ndarray]:
+        """The means (k, s) and own covariances (k, s, s) of the non-vehicle blocks ``keys``,
+        all of one size s, as copies: ``mean`` and ``cov`` of each, at once."""
+        blocks = [self.block(k) for k in keys]
+        size = blocks[0].size if blocks else 0
+        if any(b.size != size for b in blocks):
+            raise StateError("means_covs: blocks of different sizes")
+        idx = np.array([b.offset for b in blocks], dtype=np.intp).reshape(-1, 1) + np.arange(size)
+        return self._x[idx], self._symmetric_at(idx[:, :, None], idx[:, None, :])
 
     def sub_cov(self, idx) -> np.ndarray:
         """The joint covariance of the states ``idx`` (a copy); applies pending prediction only
