@@ -223,8 +223,8 @@ class State:
 
     def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
         """Covariance elements at index arrays ``I``, ``J`` (broadcast), from the storage."""
-        here = (I < N_VEHICLE) | (I >= J)
-        return self._P[np.where(here, I, J), np.where(here, J, I)]
+        row = np.where(I < N_VEHICLE, I, np.maximum(I, J))
+        return self._P[row, I + J - row]
 
     @property
     def P_vehicle(self) -> np.ndarray:
