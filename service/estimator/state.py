@@ -75,7 +75,7 @@ def capacity(n: int, max_dim: int) -> int:
     return min(max_dim, n + max(64, n // 32))
 
 
-#: Rows per block of the symmetric update: a block's strip of P and of W stay in cache.
+#: Rows per block of the downdate: a block's strip of P and of W stay in cache.
 UPDATE_BLOCK = 128
 
 
