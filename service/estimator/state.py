@@ -61,7 +61,7 @@ def release_beyond(flat: np.ndarray, used: int) -> None:
     as zeros afterwards); nothing if the storage is not anonymous memory."""
     import mmap
 
-    mm = flat.base
+    mm = flat.base.obj if isinstance(flat.base, memoryview) else flat.base
     if not isinstance(mm, mmap.mmap) or not hasattr(mmap, "MADV_DONTNEED"):
         return
     start = -(-8 * used // mmap.PAGESIZE) * mmap.PAGESIZE

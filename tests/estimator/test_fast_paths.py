@@ -319,3 +319,14 @@ def test_the_covariance_follows_the_state_size_across_re_layouts_in_and_out_of_t
         for i in range(220, 400):
             st.augment(("c", txn, i), rng.standard_normal(2), list(POSE), rng.standard_normal((2, 3)), np.eye(2))
         big = st._cap
+
+
+def test_storage_past_the_live_block_is_given_back():
+    flat = state_mod.reserved_zeros(1 << 20)
+    flat[:] = 1.0
+    state_mod.release_beyond(flat, 1000)
+    assert flat[:1000].min() == 1.0
+    import mmap
+
+    first = -(-8 * 1000 // mmap.PAGESIZE) * mmap.PAGESIZE // 8  # the first whole page past them
+    assert flat[first - 1] == 1.0 and flat[first] == 0.0 and flat[-1] == 0.0  # released: zeros again
