@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import threading
 from collections import Counter, deque
-from typing import Protocol
+from typing import Callable, Protocol
 
 #: Raw records held between ticks, at most.
 MAX_PENDING = 20_000
@@ -56,6 +56,8 @@ class Inbox:
         self.peak_bytes = 0
         self.counters: Counter[str] = Counter()
         self._lock = threading.Lock()
+        #: Called after a record is taken (on the transport's thread): wakes the loop at once.
+        self.on_put: Callable[[], None] | None = None
 
     def put(self, item) -> bool:
         kind, payload = item
@@ -73,6 +75,8 @@ class Inbox:
             self.bytes += size
             self.peak_bytes = max(self.peak_bytes, self.bytes)
             self.counters["received"] += 1
+        if self.on_put is not None:
+            self.on_put()
         return True
 
     def pop(self):

@@ -568,6 +568,10 @@ class Writer:
         self.write_ms = 0.0
         self.max_encode_ms = 0.0
 
+    @property
+    def next_due(self) -> float:
+        return self._next
+
     def maybe_write(self, now: float, source) -> bool:
         if now < self._next:
             return False

@@ -57,6 +57,9 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "max_future": (2.0, "s", "inputs further ahead of the newest IMU sample are rejected"),
         "log_interval": (5.0, "s", "rejections are logged at most once per reason per interval"),
         "tick_budget": (0.5, "", "share of a tick period spent on inputs; the rest waits for the next tick"),
+        "fusion_thread": (True, "", "fuse on a worker thread, so a long update never holds back a state publication (off: inline on the loop)"),
+        "state_on_motion": (True, "", "publish a state as soon as a motion sample (IMU) arrives, not only on the tick (least latency)"),
+        "max_pending_jobs": (4000, "", "fusion jobs queued at most; beyond, inputs wait in the inbox (and it drops the excess, flagged)"),
         "inbox_max_bytes": (8 * 1024 * 1024, "B", "input bytes held between ticks; beyond, new records are dropped and counted"),
         "inbox_max_records": (20000, "", "input records held between ticks; beyond, new records are dropped and counted"),
     },
@@ -75,6 +78,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "imu_timeout": (0.5, "s", "no IMU accepted this long (wall clock): status stale"),
         "camera_timeout": (2.0, "s", "no frame accepted this long, once frames came: flag camera_stale"),
         "hold": (5.0, "s", "an event flag stays raised this long (data time)"),
+        "fusion_lag_max": (0.5, "s", "fusion work handed over and not done yet, in data time, beyond this (a fusion job that does not end, a worker behind): flag fusion_behind, status degraded"),
         "rejoin_after": (10, "", "consecutive IMU samples on a new clock before the filter re-anchors to it"),
         "min_frame_interval": (0.02, "s", "a frame this close to an accepted one is a duplicate or a flood (rejected): cameras here run at 5-20 Hz"),
         "gap_yaw_rate": (_G.yaw_rate, "rad/s", "unknown yaw rate assumed during an IMU outage (1 sigma)"),
@@ -307,7 +311,7 @@ class ServiceConfig:
             raise ConfigError(f"loop.latency: must be in [0, 5] s, got {lp['latency']}")
         if not 0.05 <= lp["tick_budget"] <= 0.95:
             raise ConfigError(f"loop.tick_budget: must be in [0.05, 0.95], got {lp['tick_budget']}")
-        for k in ("inbox_max_bytes", "inbox_max_records"):
+        for k in ("inbox_max_bytes", "inbox_max_records", "max_pending_jobs"):
             if lp[k] < 1:
                 raise ConfigError(f"loop.{k}: must be >= 1, got {lp[k]}")
 

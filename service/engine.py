@@ -46,8 +46,12 @@ class RateLimitedLog:
 
 class Engine:
     def __init__(self, cfg: ServiceConfig, log_interval: float | None = None,
-                 sensors: Registry | None = None):
+                 sensors: Registry | None = None, executor=None):
+        """``executor``: runs the fusion jobs (the service's FusionWorker, off the loop thread);
+        None runs them inline (replay, tests, tools). The numbers are the same either way."""
         self.cfg = cfg
+        self.executor = executor
+        self._run = executor.submit if executor is not None else (lambda fn, *args: fn(*args))
         loop = cfg.section("loop")
         h = cfg.section("health")
         self.sensors = sensors or SENSORS
@@ -57,9 +61,11 @@ class Engine:
         self.health = Health(h["hold"], h["imu_timeout"], h["camera_timeout"])
         self.gap_model = GapModel(h["gap_yaw_rate"], h["gap_accel"], h["gap_max_speed"], h["unknown_gap"])
         self.fusion = FusionBuffer(self.filt, loop["latency"], loop["max_future"], self.gap_model,
-                                   h["rejoin_after"], h["min_frame_interval"], self.health, self.sensors)
+                                   h["rejoin_after"], h["min_frame_interval"], self.health, self.sensors,
+                                   executor=executor)
         self.monitor = InnovationMonitor()
         self.snapshot_interval = h["snapshot_interval"]
+        self.fusion_lag_max = h["fusion_lag_max"]
         self.recovery_sigmas = np.array(h["divergence_sigmas"], dtype=float)
         self.relocalized_sigma = h["relocalized_sigma"]
         self.recovery_interval = h["divergence_recovery_interval"]
@@ -79,6 +85,8 @@ class Engine:
         self._nis: list[float] = []
         self._nis_count = 0
         self._nis_over = 0
+        self._state_errors_seen = 0  # filter_StateError count at the last supervision
+        self._healthy = True  # the filter's health at the last state message made while in
 
     # --- input -------------------------------------------------------------------------------
     def ingest(self, kind: str, payload: bytes, wall: float | None = None) -> None:
@@ -102,12 +110,11 @@ class Engine:
             if bad:
                 self._reject(f"{kind}:out_of_range", f"{bad}={getattr(s, bad)} is outside its physical range")
                 continue
-            faults = self.fusion.rejected["filter_StateError"]
             try:
                 reason = self.fusion.add(s)
             except Exception as e:  # a bug must not end the process: count it, flag it, go on
                 self._reject(f"{kind}:internal_error", f"{type(e).__name__}: {e}")
-                self.health.event(Flag.TICK_FAULT, self.filt.t)
+                self.health.event(Flag.TICK_FAULT, self.t)
                 continue
             if reason:
                 # A kind this filter has no model for is counted, but it is not bad input.
@@ -116,19 +123,37 @@ class Engine:
                 self.health.imu_arrived(wall)
             elif sensor.camera:
                 self.health.frame_arrived(wall)
-            self._supervise(repair=self.fusion.rejected["filter_StateError"] != faults)
+            self._run(self._supervise_after_sample)
+
+    def job_failed(self, description: str) -> None:
+        """A fusion job raised on the worker (a bug: the filter rolled back its transaction)."""
+        self.rejected["fusion:internal_error"] += 1
+        self.health.event(Flag.TICK_FAULT, self.t)
 
     def _reject(self, reason: str, message: str, bad_input: bool = True) -> None:
         self.rejected[reason] += 1
         if bad_input:
-            self.health.event(Flag.INPUT_REJECTED, self.filt.t)
+            self.health.event(Flag.INPUT_REJECTED, self.t)
         self.logger.warn(reason, message)
 
-    def finish(self) -> None:
-        self.fusion.flush()
-        self._supervise(repair=False)
+    @property
+    def t(self) -> float | None:
+        """The data time of the published estimate (the fused anchor's)."""
+        return self.fusion.anchor_t
 
-    # --- supervision: divergence, repair, known-good copies ---------------------------------
+    def finish(self) -> None:
+        """Fuse everything held. Behind an executor, only while in (the jobs run here)."""
+        self.fusion.flush()
+        self._run(self._supervise, False)
+        if self.executor is not None:
+            self.executor.run_pending()
+
+    # --- supervision: divergence, repair, known-good copies (jobs of the back) ---------------
+    def _supervise_after_sample(self) -> None:
+        errors = self.fusion.rejected["filter_StateError"]
+        repair, self._state_errors_seen = errors != self._state_errors_seen, errors
+        self._supervise(repair)
+
     def _supervise(self, repair: bool) -> None:
         results = list(self.fusion.results)
         self.fusion.results.clear()
@@ -252,14 +277,25 @@ class Engine:
 
     # --- output ------------------------------------------------------------------------------
     def health_word(self, wall: float | None = None) -> int:
-        return self.health.word(self.filt.t, wall)
+        return self.health.word(self.t, wall)
 
     def status(self, wall: float | None = None, word: int | None = None) -> str:
         word = self.health_word(wall) if word is None else word
-        return status(word, self.fusion.latest_imu_t is not None, self.filt.state.is_healthy(),
-                      bool(self.filt.landmarks))
+        if self.executor is None:
+            self.check_health()
+        # Behind a worker, the health found when the loop was last in (every tick): a job that
+        # breaks the state rolls back, and the check reads the whole covariance.
+        return status(word, self.fusion.latest_imu_t is not None, self._healthy, bool(self.filt.landmarks))
+
+    def check_health(self) -> None:
+        """O(n): the filter state's soundness, for the status (while in, behind a worker)."""
+        self._healthy = self.filt.state.is_healthy()
 
     def state_message(self, wall: float | None = None) -> dict:
+        # Work handed to the fusion worker and not done yet, in data time (inline: none).
+        fused, handed = self.fusion.anchor_t, self.fusion.t_fused
+        self.health.set(Flag.FUSION_BEHIND, fused is not None and handed is not None
+                        and handed - fused > self.fusion_lag_max)
         t, xv, P = self.last_output = self.fusion.output()  # kept: ODOMETRY sends the same
         self.state_seq += 1
         word = self.health_word(wall)

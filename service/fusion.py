@@ -5,6 +5,13 @@ frame that arrives late (after newer IMU samples) is still fused at its own time
 than the horizon are rejected and counted. An output predictor carries the vehicle estimate from
 the horizon to the newest IMU sample for publishing. Fusion depends only on the order in which
 samples are added, never on a clock, so replaying a recorded input stream is bit-identical.
+
+The buffer has a front and a back. The front (``add``) decides, from the input order alone,
+what is accepted and when the horizon moves; the back (the sequencer and the filter) does the
+fusion. The front hands the back its work through ``executor`` (inline by default; the service's
+fusion worker, service/worker.py, runs it off the loop thread), so both give the same numbers.
+The output predictor starts from the *anchor*: the vehicle estimate after the last motion sample
+the back has fused, published after each of its jobs.
 """
 from __future__ import annotations
 
@@ -59,7 +66,9 @@ class FusionBuffer:
     def __init__(self, filt: EkfSlam, latency: float = 0.15, max_future: float = 2.0,
                  gap_model: GapModel | None = None, rejoin_after: int = 10,
                  min_frame_interval: float = 0.02, health: Health | None = None,
-                 registry: Registry | None = None):
+                 registry: Registry | None = None, executor=None):
+        """``executor``: runs the back's jobs (``submit(fn, *args)``), e.g. a FusionWorker;
+        None runs them at once."""
         if not (latency >= 0.0 and max_future > 0.0 and rejoin_after >= 1 and min_frame_interval >= 0.0):
             raise ValueError("latency must be >= 0, max_future > 0, rejoin_after >= 1, min_frame_interval >= 0")
         self.filt = filt
@@ -70,8 +79,17 @@ class FusionBuffer:
         self.min_frame_interval = float(min_frame_interval)
         self.health = health or Health()
         self.registry = registry or SENSORS
+        self.executor = executor
+        self._run = executor.submit if executor is not None else _call
         # The motion input ("imu": the IMU, or whatever the filter propagates with).
-        self._imu: deque = deque()  # accepted, not yet fused (newer than the horizon)
+        self._imu: deque = deque()  # accepted, newer than the horizon (not yet handed to the back)
+        # Accepted motion samples the output predictor may still need: (index, sample), until
+        # the anchor says the back has fused them.
+        self._recent: deque = deque()
+        self._index = 0  # of the last accepted motion sample
+        #: The filter's time once the back has done the work handed to it: the front's
+        #: decisions use this, never the filter's own clock, so they depend on input order only.
+        self.t_fused: float | None = filt.t
         self._other_timeline: list = []  # consistent samples off the current clock
         # Recently accepted measurement times, per kind (duplicates).
         self._times: defaultdict[str, deque[float]] = defaultdict(lambda: deque(maxlen=64))
@@ -83,6 +101,9 @@ class FusionBuffer:
         self.results: deque[FrameResult] = deque(maxlen=256)  # fused frames not yet published
         self.last_error: str | None = None
         self._resume: tuple | None = None  # (checkpoint time, callback): see resume()
+        # The back's side.
+        self._fused_index = 0  # of the last motion sample the back has fused
+        self._anchor = self._current_anchor()
 
     # --- input -------------------------------------------------------------------------------
     def add(self, sample) -> str | None:
@@ -130,7 +151,7 @@ class FusionBuffer:
         return "imu_not_increasing" if s.t <= latest else "imu_time_jump"
 
     def _accept_imu(self, s) -> None:
-        last = self.latest_imu_t if self.latest_imu_t is not None else self.filt.t
+        last = self.latest_imu_t if self.latest_imu_t is not None else self.t_fused
         if last is not None and s.t - last > self.filt.config.max_dt:
             # Flagged on arrival, not when the gap reaches the fusion horizon: the output
             # predictor publishes across it at once.
@@ -139,15 +160,17 @@ class FusionBuffer:
                 self.health.event(Flag.FILTER_RESET, s.t)
         self.latest_imu_t = s.t
         self._on_clock += 1
-        self._imu.append(s)
+        self._index += 1
+        self._imu.append((self._index, s))
+        self._recent.append((self._index, s))
         self._fuse_to(s.t - self.latency)
 
     def _add_measurement(self, sensor: Sensor, m) -> str | None:
-        filt_t = self.filt.t
+        filt_t = self.t_fused
         if filt_t is not None and m.t < filt_t:
             return f"{sensor.label}_late"
         # Before the first motion sample of a clock nothing can be fused: its interval is unknown.
-        if self.latest_imu_t is None or (filt_t is None and m.t < self._imu[0].t):
+        if self.latest_imu_t is None or (filt_t is None and m.t < self._imu[0][1].t):
             return f"{sensor.label}_before_imu"
         if m.t > self.latest_imu_t + self.max_future:
             return f"{sensor.label}_future"
@@ -158,7 +181,7 @@ class FusionBuffer:
             if any(abs(m.t - t) < self.min_frame_interval for t in times):
                 return f"{sensor.label}_duplicate"
             times.append(m.t)
-        self.sequencer.add_measurement(m)
+        self._run(self.sequencer.add_measurement, m)
         return None
 
     # --- clocks ------------------------------------------------------------------------------
@@ -166,17 +189,18 @@ class FusionBuffer:
         """Leave the old clock for the new one that ``samples`` run on; the map is kept."""
         old = self.latest_imu_t
         self.flush()  # what the old clock still had behind the horizon
-        self.rejected["frame_dropped_reanchor"] += self.sequencer.clear()
+        self._run(self._drop_waiting)
         self._times.clear()
         t0 = samples[0].t
         if self._on_clock < self.rejoin_after:
             # The old clock had fewer samples than the new one needs to be believed: it was
             # the outlier (a stray sample before the stream began). Nothing was integrated on
             # it, so the filter only takes the new time.
-            if self.filt.t is not None:
-                self.filt.reanchor(t0, np.zeros(vehicle.N_VEHICLE))
+            if self.t_fused is not None:
+                self._run(self.filt_reanchor, t0, np.zeros(vehicle.N_VEHICLE))
+                self.t_fused = t0
             self.rejected["imu_clock_outlier"] += 1
-        elif old is not None and self.filt.t is not None and 0.0 < t0 - self.filt.t <= self.gap_model.max_bridge:
+        elif old is not None and self.t_fused is not None and 0.0 < t0 - self.t_fused <= self.gap_model.max_bridge:
             # The same clock after a long outage: the bridge in _advance carries the mean on
             # the first new sample's inputs and grows the covariance by the gap.
             self.rejected["imu_outage_rejoined"] += 1
@@ -194,10 +218,21 @@ class FusionBuffer:
             self._accept_imu(s)
 
     def _reanchor_filter(self, t: float, gap: float, speed_unknown: bool = False) -> None:
+        self._run(self._reanchor_now, t, gap, speed_unknown)
+        self.t_fused = t
+
+    # The back's jobs (run by the executor, in order).
+    def _reanchor_now(self, t: float, gap: float, speed_unknown: bool = False) -> None:
         filt = self.filt
         filt.reanchor(t, self.gap_model.for_vehicle(gap, filt.state.x, filt.state.P_vehicle,
                                                     mean_followed=not speed_unknown))
         self.health.event(Flag.FILTER_RESET, t)
+
+    def filt_reanchor(self, t: float, sigmas) -> None:
+        self.filt.reanchor(t, sigmas)
+
+    def _drop_waiting(self) -> None:
+        self.rejected["frame_dropped_reanchor"] += self.sequencer.clear()
 
     # --- resume from a checkpoint (service/checkpoint.py) ------------------------------------
     def resume(self, t: float | None, on_reanchor=None) -> None:
@@ -206,36 +241,51 @@ class FusionBuffer:
         vehicle moved), the vehicle covariance grown by the outage; ``on_reanchor(sigma)`` is
         then called with the position sigma from before."""
         self._resume = None if t is None else (float(t), on_reanchor)
+        self.t_fused = self.filt.t
+        self.publish_anchor()
 
     def _resume_reanchor(self, s) -> None:
         assert self._resume is not None
         (t_ck, callback), self._resume = self._resume, None
         gap = s.t - t_ck if s.t > t_ck else self.gap_model.unknown_gap
+        self._run(self._resume_now, s.t, gap, callback)
+        self.t_fused = s.t
+        self.rejected["imu_resumed"] += 1
+
+    def _resume_now(self, t: float, gap: float, callback) -> None:
         before = vehicle.position_sigma(self.filt.state.P_vehicle)
         # The mean stayed put while the vehicle moved on.
-        self._reanchor_filter(s.t, gap, speed_unknown=True)
-        self.rejected["imu_resumed"] += 1
+        self._reanchor_now(t, gap, speed_unknown=True)
         if callback is not None:
             callback(before)
 
     # --- fusion ------------------------------------------------------------------------------
     def _fuse_to(self, horizon: float) -> None:
-        while self._imu and self._imu[0].t <= horizon:
-            s = self._imu.popleft()
-            try:
-                self._advance(s)
-            except TimeError as e:
-                # The filter cannot integrate to this sample (should not happen after the
-                # checks above): re-anchor there rather than reject every later sample.
-                self.rejected["filter_TimeError"] += 1
-                self.last_error = str(e)
-                if self.filt.t is None or s.t > self.filt.t:
-                    self._reanchor_filter(s.t, 0.0 if self.filt.t is None else s.t - self.filt.t)
-            except StateError as e:
-                # Rolled back by the filter: the state is the one before the sample or frame.
-                self.rejected["filter_StateError"] += 1
-                self.last_error = str(e)
-                self.health.event(Flag.NUMERICAL_FAULT, self.filt.t)
+        """Hand the back the motion samples the horizon has passed."""
+        while self._imu and self._imu[0][1].t <= horizon:
+            index, s = self._imu.popleft()
+            self.t_fused = s.t
+            self._run(self._fuse, index, s)
+        fused = self.anchor[0]
+        while self._recent and self._recent[0][0] <= fused:
+            self._recent.popleft()
+
+    def _fuse(self, index: int, s) -> None:
+        self._fused_index = index
+        try:
+            self._advance(s)
+        except TimeError as e:
+            # The filter cannot integrate to this sample (should not happen after the
+            # checks above): re-anchor there rather than reject every later sample.
+            self.rejected["filter_TimeError"] += 1
+            self.last_error = str(e)
+            if self.filt.t is None or s.t > self.filt.t:
+                self._reanchor_now(s.t, 0.0 if self.filt.t is None else s.t - self.filt.t)
+        except StateError as e:
+            # Rolled back by the filter: the state is the one before the sample or frame.
+            self.rejected["filter_StateError"] += 1
+            self.last_error = str(e)
+            self.health.event(Flag.NUMERICAL_FAULT, self.filt.t)
 
     def _advance(self, s) -> None:
         filt = self.filt
@@ -265,13 +315,32 @@ class FusionBuffer:
         self._fuse_to(float("inf"))
 
     # --- output ------------------------------------------------------------------------------
+    def _current_anchor(self) -> tuple:
+        st = self.filt.state
+        return (self._fused_index, self.filt.t, st.x[: vehicle.N_VEHICLE].copy(), st.P_vehicle.copy())
+
+    def publish_anchor(self) -> None:
+        """The back, after each of its jobs: what the output predictor starts from (one
+        reference swap, so the loop reads it whole while the next job runs)."""
+        self._anchor = self._current_anchor()
+
+    @property
+    def anchor_t(self) -> float | None:
+        return self.filt.t if self.executor is None else self._anchor[1]
+
+    @property
+    def anchor(self) -> tuple:
+        """(index of the last fused motion sample, its time, vehicle mean, vehicle covariance).
+        Run inline, the filter as it stands; behind an executor, the last one published."""
+        return self._current_anchor() if self.executor is None else self._anchor
+
     def output(self) -> tuple[float | None, np.ndarray, np.ndarray]:
         """The vehicle estimate and covariance predicted to the newest IMU sample."""
+        fused, t, xv, P = self.anchor
+        while self._recent and self._recent[0][0] <= fused:
+            self._recent.popleft()
+        pending = [s for _, s in self._recent]  # the anchor's arrays are never written: no copy
         filt = self.filt
-        xv = filt.state.x[: vehicle.N_VEHICLE].copy()
-        P = filt.state.P_vehicle.copy()
-        t = filt.t
-        pending = list(self._imu)
         if t is None:
             if not pending:
                 return None, xv, P
@@ -302,3 +371,7 @@ class FusionBuffer:
     @property
     def buffered(self) -> dict:
         return {"imu": len(self._imu), "frames": self.sequencer.waiting}
+
+
+def _call(fn, *args) -> None:
+    fn(*args)

@@ -9,6 +9,7 @@ so its numbers and its flags never depend on when it runs). See docs/reliability
 from __future__ import annotations
 
 import enum
+import threading
 from collections import deque
 
 
@@ -27,6 +28,7 @@ class Flag(enum.IntFlag):
     TICK_FAULT = 1 << 11  # an unexpected exception in the loop was caught and counted
     IMU_CLOCK_RATE = 1 << 12  # the IMU source's clock runs at another rate (SITL --speedup): unsupported
     IMU_LINK_DOWN = 1 << 13  # the IMU driver's link is down and reconnecting
+    FUSION_BEHIND = 1 << 14  # the fused estimate lags the newest IMU sample: the state is dead reckoning from it
 
 
 #: Flags that describe an event rather than a condition: held for ``hold`` seconds.
@@ -46,18 +48,22 @@ class Health:
         self._events: dict[Flag, float | None] = {}  # flag -> data time of the last event
         self._conditions = Flag(0)
         self.counts: dict[str, int] = {}
+        # The fusion worker raises events while the loop reads the word (service/worker.py).
+        self._lock = threading.Lock()
         self.last_imu_wall: float | None = None
         self.last_frame_wall: float | None = None
         self.frame_ever = False
 
     # --- events and conditions ---------------------------------------------------------------
     def event(self, flag: Flag, t: float | None) -> None:
-        self._events[flag] = None if t is None else float(t)
         name = str(flag.name).lower()
-        self.counts[name] = self.counts.get(name, 0) + 1
+        with self._lock:
+            self._events[flag] = None if t is None else float(t)
+            self.counts[name] = self.counts.get(name, 0) + 1
 
     def set(self, flag: Flag, on: bool) -> None:
-        self._conditions = (self._conditions | flag) if on else (self._conditions & ~flag)
+        with self._lock:
+            self._conditions = (self._conditions | flag) if on else (self._conditions & ~flag)
 
     def imu_arrived(self, wall: float | None) -> None:
         if wall is not None:
@@ -70,12 +76,13 @@ class Health:
 
     # --- the word ----------------------------------------------------------------------------
     def word(self, t: float | None, wall: float | None) -> int:
-        w = self._conditions
-        for flag, t_event in list(self._events.items()):
-            if t_event is None and t is not None:
-                self._events[flag] = t_event = t  # raised before the filter had a time
-            if t_event is None or t is None or t - t_event < self.hold or t < t_event:
-                w |= flag
+        with self._lock:
+            w = self._conditions
+            for flag, t_event in list(self._events.items()):
+                if t_event is None and t is not None:
+                    self._events[flag] = t_event = t  # raised before the filter had a time
+                if t_event is None or t is None or t - t_event < self.hold or t < t_event:
+                    w |= flag
         if wall is not None:
             if self.last_imu_wall is not None and wall - self.last_imu_wall > self.imu_timeout:
                 w |= Flag.IMU_STALE
@@ -105,7 +112,8 @@ def status(word: int, started: bool, healthy: bool, mapped: bool) -> str:
     if not mapped:
         return "dead_reckoning"
     if word & (Flag.INNOVATION_FAILURES | Flag.CAMERA_STALE | Flag.CLOCK_JUMP
-               | Flag.NUMERICAL_FAULT | Flag.FILTER_RESET | Flag.IMU_CLOCK_RATE | Flag.IMU_LINK_DOWN):
+               | Flag.NUMERICAL_FAULT | Flag.FILTER_RESET | Flag.IMU_CLOCK_RATE | Flag.IMU_LINK_DOWN
+               | Flag.FUSION_BEHIND):
         return "degraded"
     return "tracking"
 

@@ -1,15 +1,22 @@
-"""The service process: an asyncio fixed-rate tick around the engine, talking zenoh.
+"""The service process: an asyncio loop around the engine, talking zenoh.
 
-Each tick takes the input records the drivers collected, ingests them in order, publishes the
-state (every tick), the per-measurement status records, the map and the diagnostics (at their
-own rates), and answers queued queries. zenoh callbacks only hand data over; all zenoh calls
-are made here, on the loop.
+The loop wakes on its fixed-rate tick and whenever an input arrives. Each step takes the input
+records the drivers collected and ingests them in order; a motion sample gets its state
+published at once (``loop.state_on_motion``), and every tick publishes one if none went out since
+the last (so staleness shows). The tick also publishes the per-measurement status records, the
+map and the diagnostics (at their own rates) and answers queued queries. zenoh callbacks only
+hand data over; all zenoh calls are made here, on the loop.
+
+Fusion runs on a worker thread (service/worker.py, ``loop.fusion_thread``): the loop enters
+between two of its jobs to ingest and read the estimator, and when a long job (a frame of a
+large map) keeps it out, it still publishes the state from the last fused anchor.
 """
 from __future__ import annotations
 
 import asyncio
 import logging
 import signal
+import sys
 import time
 
 from . import protocol
@@ -22,8 +29,11 @@ from .outputs import Outputs
 from .recording import Recorder
 from .sensors import Registry
 from .session import open_session
+from .worker import FusionWorker
 
 log = logging.getLogger("bslam")
+
+SWITCH_INTERVAL_S = 0.0005
 
 
 class Service:
@@ -37,7 +47,11 @@ class Service:
                  sensors: Registry | None = None):
         self.cfg = cfg
         lp = cfg.section("loop")
-        self.engine = Engine(cfg, sensors=sensors)
+        self.worker: FusionWorker | None = FusionWorker() if lp["fusion_thread"] else None
+        self.engine = Engine(cfg, sensors=sensors, executor=self.worker)
+        if self.worker is not None:
+            self.worker.after = self.engine.fusion.publish_anchor
+            self.worker.on_error = self.engine.job_failed
         if resume is not None:  # a checkpoint read by service.checkpoint.read
             self.engine.restore(resume)
         ck = cfg.section("checkpoint")
@@ -57,6 +71,10 @@ class Service:
         self.ticks = 0
         self.deadline_misses = 0
         self.max_tick_s = 0.0
+        self.steps = 0  # ticks and input wake-ups
+        self.states_published = 0
+        self.states_while_fusing = 0  # published from the anchor while a job kept the loop out
+        self.inputs_held_for_fusion = 0  # steps that left inputs in the inbox: the job queue was full
         self.tick_faults = 0
         self.backlog = 0
         self._dropped_seen = 0
@@ -66,10 +84,22 @@ class Service:
         self._diag_period = 1.0 / lp["diagnostics_rate_hz"]
         self._next_map = self._next_diag = 0.0
         self._budget_s = lp["tick_budget"] * self._period
+        self._enter_wait_s = min(0.002, 0.25 * self._period)  # for the job in hand to end
+        self._state_on_motion = lp["state_on_motion"]
+        self._max_pending = lp["max_pending_jobs"]
+        self._state_since_tick = False
+        self._inside_due = False  # a step could not enter: the next one tries again
+        self._switch_interval: float | None = None
         self._tick_log = RateLimitedLog(lp["log_interval"])
 
     # --- the parts -----------------------------------------------------------------------------
     async def __aenter__(self) -> "Service":
+        if self.worker is not None:
+            # The GIL passes between threads every switch interval (5 ms by default): a loop
+            # woken by an input while the worker runs Python would wait that long to publish.
+            self._switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL_S))
+            self.worker.start()
         if self.session is None:
             self.session = open_session(self.cfg.section("zenoh"))
         try:
@@ -101,19 +131,69 @@ class Service:
     def _fresh(self, name: str) -> dict:
         return self.engine.state_message() if name == "state" else self.engine.map_message()
 
-    # --- the tick ----------------------------------------------------------------------------
+    # --- a step: the tick, or an input's arrival -----------------------------------------------
     def tick(self, now: float) -> None:
+        """One tick (the tests drive the service with it)."""
+        self.step(now, tick=True)
+
+    def step(self, now: float, tick: bool) -> None:
+        """Inputs are taken and the state published on every step, beside a running fusion
+        job (the fusion front shares nothing with it but the health word and the job queue);
+        what reads the estimator (status records, map, diagnostics, queries, its health)
+        waits until the loop is in, between two jobs."""
+        self.steps += 1
+        eng = self.engine
+        latest = eng.fusion.latest_imu_t
+        self._take_inputs(now)
+        if self._state_on_motion and eng.fusion.latest_imu_t != latest:
+            self._publish_state(now)
+        worker = self.worker
+        if tick or self._inside_due:
+            if worker is None or worker.try_enter(self._enter_wait_s if tick else 0.0):
+                self._inside_due = False
+                try:
+                    self._step_inside(now, tick)
+                finally:
+                    if worker is not None:
+                        worker.leave()
+            else:
+                # A long job holds the estimator: the worker parks after it and wakes the loop.
+                self._inside_due = True
+                if tick and not self._state_since_tick:
+                    self.states_while_fusing += 1
+                    self._publish_state(now)  # from the last fused anchor
+        if tick:
+            self._state_since_tick = False
+
+    def _publish_state(self, now: float) -> None:
         eng, inputs, outputs = self.engine, self.inputs, self.outputs
-        assert inputs is not None and outputs is not None, "tick() outside `async with service`"
+        assert inputs is not None and outputs is not None
+        outputs.publish("state", eng.state_message(now))
+        self.states_published += 1
+        self._state_since_tick = True
+        t, xv, P = eng.last_output  # the estimate just published, not predicted again
+        if t is not None:
+            for sink in inputs.estimate_sinks:
+                sink.set_estimate(t, xv, P)
+
+    def _take_inputs(self, now: float) -> None:
+        eng, inputs = self.engine, self.inputs
+        assert inputs is not None and self.outputs is not None, "tick() outside `async with service`"
         inputs.pump()
         for d in inputs.links:  # a MAVLink link's health becomes the estimator's
             st = d.stats()
             eng.health.set(Flag.IMU_CLOCK_RATE, bool(st.get("clock_rate_mismatch")))
             eng.health.set(Flag.IMU_LINK_DOWN, st.get("link") == "down")
-        # Inputs for at most the tick budget: the rest waits in the inbox (which is bounded and
-        # drops the excess), so a flood can slow fusion but never stop publication.
+        # Inputs for at most the tick budget, and while the fusion keeps up: the rest waits in
+        # the inbox (which is bounded and drops the excess), so a flood can slow fusion but
+        # never stop publication.
         deadline = time.perf_counter() + self._budget_s
+        worker = self.worker
         while time.perf_counter() < deadline:
+            if worker is not None and worker.pending >= self._max_pending:
+                self.inputs_held_for_fusion += 1
+                eng.health.event(Flag.OVERLOAD, eng.t)
+                break
             item = inputs.pop()
             if item is None:
                 break
@@ -125,14 +205,16 @@ class Service:
         dropped = inputs.inbox.counters["dropped_overflow"]
         if dropped > self._dropped_seen:
             self._dropped_seen = dropped
-            eng.health.event(Flag.OVERLOAD, eng.filt.t)
+            eng.health.event(Flag.OVERLOAD, eng.t)
+
+    def _step_inside(self, now: float, tick: bool) -> None:
+        eng, outputs, worker = self.engine, self.outputs, self.worker
+        assert outputs is not None
+        eng.check_health()
         for r in eng.take_results():
             outputs.publish("status", protocol.status_message(r.t, r.statuses, r.sample))
-        outputs.publish("state", eng.state_message(now))
-        t, xv, P = eng.last_output  # the estimate just published, not predicted again
-        if t is not None:
-            for sink in inputs.estimate_sinks:
-                sink.set_estimate(t, xv, P)
+        if tick and not self._state_since_tick:
+            self._publish_state(now)
         # Each output on its own: one that fails is counted and skipped to its next time, and
         # never holds back the others (a failing map once stopped diagnostics and checkpoints).
         if now >= self._next_map:
@@ -143,16 +225,19 @@ class Service:
             self._guarded("diagnostics", lambda: outputs.publish(
                 "diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats(), now)))
         self._guarded("queries", outputs.answer_queries)
-        if self.checkpointer is not None:
+        if self.checkpointer is not None and tick:
             ckw = self.checkpointer
-            self._guarded("checkpoint", lambda: ckw.maybe_write(now, eng))
+            if worker is None:
+                self._guarded("checkpoint", lambda: ckw.maybe_write(now, eng))
+            elif now >= ckw.next_due:  # encoding copies the covariance: a job, off the loop
+                worker.submit(ckw.maybe_write, now, eng)
 
     def _guarded(self, what: str, fn) -> None:
         try:
             fn()
         except Exception as e:
             self.tick_faults += 1
-            self.engine.health.event(Flag.TICK_FAULT, self.engine.filt.t)
+            self.engine.health.event(Flag.TICK_FAULT, self.engine.t)
             self._tick_log.warn(f"tick_fault_{what}", f"{what}: {type(e).__name__}: {e}")
 
     def loop_stats(self) -> dict:
@@ -161,7 +246,12 @@ class Service:
             "rate_hz": round(self.ticks / elapsed, 2),
             "target_hz": self.cfg.section("loop")["rate_hz"],
             "ticks": self.ticks,
+            "steps": self.steps,
             "deadline_misses": self.deadline_misses,
+            "states": self.states_published,
+            "states_while_fusing": self.states_while_fusing,
+            "inputs_held_for_fusion": self.inputs_held_for_fusion,
+            "fusion": None if self.worker is None else self.worker.stats(),
             "max_tick_ms": round(1000 * self.max_tick_s, 3),
             "tick_faults": self.tick_faults,
             "backlog": self.backlog,
@@ -179,37 +269,68 @@ class Service:
     async def _loop(self, stop: asyncio.Event | None) -> None:
         loop = asyncio.get_running_loop()
         self.stop_event = stop = stop or asyncio.Event()
+        wake = asyncio.Event()
+
+        def notify() -> None:  # from any thread
+            try:
+                loop.call_soon_threadsafe(wake.set)
+            except RuntimeError:  # the loop is closed: shutting down
+                pass
+
+        if self.worker is not None:
+            self.worker.on_parked = notify
+        if self._state_on_motion and self.inputs is not None:
+            self.inputs.inbox.on_put = notify
         period = self._period
         self._t_start = time.monotonic()
         self._next_map = self._next_diag = 0.0
         next_tick = loop.time()
         self.started.set()
-        log.info("bslam running: vehicle %s, imu %s", self.cfg.keys.vehicle, self.imu.name if self.imu else "?")
-        while not stop.is_set():
-            delay = next_tick - loop.time()
-            if delay > 0:
-                try:
-                    await asyncio.wait_for(stop.wait(), timeout=delay)
-                    break
-                except asyncio.TimeoutError:
-                    pass
-            now = loop.time()
-            if now - next_tick > period:
-                # Late by more than a whole period: count it and start afresh from now,
-                # rather than firing a burst of catch-up ticks.
-                self.deadline_misses += 1
-                next_tick = now
-            t0 = time.perf_counter()
-            self._guarded("tick", lambda: self.tick(time.monotonic()))  # a bug never ends the process
-            dt = time.perf_counter() - t0
-            self.max_tick_s = max(self.max_tick_s, dt)
-            self.ticks += 1
-            next_tick += period
+        log.info("bslam running: vehicle %s, imu %s, fusion %s", self.cfg.keys.vehicle,
+                 self.imu.name if self.imu else "?", "on a worker thread" if self.worker else "inline")
+        stopping = asyncio.ensure_future(stop.wait())
+        woken: asyncio.Future | None = None
+        try:
+            while not stop.is_set():
+                delay = next_tick - loop.time()
+                if delay > 0:
+                    if woken is None:
+                        woken = asyncio.ensure_future(wake.wait())
+                    done, _ = await asyncio.wait({woken, stopping}, timeout=delay,
+                                                 return_when=asyncio.FIRST_COMPLETED)
+                    if stopping in done:
+                        break
+                    if woken in done:
+                        woken = None
+                        wake.clear()
+                now = loop.time()
+                tick = now >= next_tick
+                if tick and now - next_tick > period:
+                    # Late by more than a whole period: count it and start afresh from now,
+                    # rather than firing a burst of catch-up ticks.
+                    self.deadline_misses += 1
+                    next_tick = now
+                t0 = time.perf_counter()
+                self._guarded("tick", lambda: self.step(time.monotonic(), tick))  # a bug never ends the process
+                if tick:
+                    self.max_tick_s = max(self.max_tick_s, time.perf_counter() - t0)
+                    self.ticks += 1
+                    next_tick += period
+        finally:
+            if self.inputs is not None:
+                self.inputs.inbox.on_put = None
+            for f in (stopping, woken):
+                if f is not None:
+                    f.cancel()
 
     def _finish(self) -> None:
         """Fuse what waits behind the latency horizon and publish it: the last state is the best
         one, and it is what a replay of the recording ends with; then the last checkpoint."""
         eng, outputs, now = self.engine, self.outputs, time.monotonic()
+        worker = self.worker
+        if worker is not None:  # the jobs waiting run here; the worker stops after the one in hand
+            worker.try_enter(timeout=60.0)
+            worker.close()
         try:
             if outputs is not None:
                 self._guarded("finish", eng.finish)
@@ -227,6 +348,11 @@ class Service:
                     log.error("final checkpoint: %s: %s", type(e).__name__, e)
 
     def _close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()
+            if self._switch_interval is not None:
+                sys.setswitchinterval(self._switch_interval)
+                self._switch_interval = None
         if self.recorder:
             self.recorder.close()
         if self.inputs is not None:
