@@ -87,6 +87,7 @@ class FusionBuffer:
         # the anchor says the back has fused them.
         self._recent: deque = deque()
         self._index = 0  # of the last accepted motion sample
+        self._steps: dict = {}  # the output predictor's mean steps per sample (see _mean_steps)
         #: The filter's time once the back has done the work handed to it: the front's
         #: decisions use this, never the filter's own clock, so they depend on input order only.
         self.t_fused: float | None = filt.t
@@ -339,34 +340,52 @@ class FusionBuffer:
         fused, t, xv, P = self.anchor
         while self._recent and self._recent[0][0] <= fused:
             self._recent.popleft()
-        pending = [s for _, s in self._recent]  # the anchor's arrays are never written: no copy
+        pending = list(self._recent)  # the anchor's arrays are never written: no copy
+        cache = self._steps
+        for i in [i for i in cache if i <= fused]:
+            del cache[i]
         filt = self.filt
         if t is None:
             if not pending:
                 return None, xv, P
-            t = pending.pop(0).t  # the first sample starts the clock, as it will in the filter
-        motion = filt.motion
+            t = pending.pop(0)[1].t  # the first sample starts the clock, as it will in the filter
         max_dt = filt.config.max_dt
-        for s in pending:
+        for index, s in pending:
             dt = s.t - t
             if dt <= 0.0:
                 continue
-            # As the fused path does: a gap is crossed in equal steps on the sample's inputs,
-            # and the covariance grows by the gap model.
-            steps = max(1, math.ceil(dt / max_dt))
             try:
-                xv_next, P_next = xv, P
-                for _ in range(steps):
-                    xv_next, X_x, Q = motion.propagate(xv_next, s, dt / steps)
+                steps = self._mean_steps(cache, index, s, t, xv, dt)
+                P_next = P
+                for X_x, Q in steps[1]:
                     P_next = X_x @ P_next @ X_x.T + Q
                 if dt > max_dt:
                     P_next = P_next + np.diag(np.square(self.gap_model.sigmas(dt, vehicle.speed_sigma(P))))
             except (ArithmeticError, ValueError):
                 break
-            if not (np.all(np.isfinite(xv_next)) and np.all(np.isfinite(P_next))):
+            xv_next = steps[0]
+            if not (np.isfinite(xv_next).all() and np.isfinite(P_next).all()):
                 break  # publish the last finite prediction; the fused path rolls back too
             xv, P, t = xv_next, P_next, s.t
         return t, xv, P
+
+    def _mean_steps(self, cache: dict, index: int, s, t: float, xv: np.ndarray, dt: float) -> tuple:
+        """The mean after sample ``s`` from ``(t, xv)``, and the (X_x, Q) of each step: as the
+        fused path does, a gap is crossed in equal steps on the sample's inputs. They depend on
+        the mean only, which is the same from one state message to the next until an update
+        moves the anchor: kept per sample for that start (compared bit for bit), so a message
+        costs a covariance product per pending sample, and the result is the same as without."""
+        hit = cache.get(index)
+        if hit is not None and hit[0] == t and (hit[1] is xv or np.array_equal(hit[1], xv)):
+            return hit[2]
+        n = max(1, math.ceil(dt / self.filt.config.max_dt))
+        xv_next, products = xv, []
+        for _ in range(n):
+            xv_next, X_x, Q = self.filt.motion.propagate(xv_next, s, dt / n)
+            products.append((X_x, Q))
+        result = (xv_next, products)
+        cache[index] = (t, xv, result)
+        return result
 
     @property
     def buffered(self) -> dict:
