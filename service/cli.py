@@ -183,6 +183,25 @@ def _add_tool_flags(p, listen=False):
                    help="zenoh JSON5 configuration with this tool's credentials (default $BSLAM_TOOL_ZENOH_CONFIG)")
 
 
+#: glibc serves a freed large block's size from its heaps from then on (the dynamic mmap
+#: threshold, up to 32 MB), and a heap keeps what it freed: the covariance-sized temporaries of
+#: an update then stayed resident (317 MB at 1000 landmarks against 227 MB with the threshold
+#: fixed, bench/perf_service.py). Fixed, blocks from 1 MiB up are mapped and given back on free.
+MMAP_THRESHOLD = 1 << 20
+
+
+def _tune_malloc() -> None:
+    """Before the service allocates; ``MALLOC_MMAP_THRESHOLD_`` in the environment wins."""
+    if "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).mallopt(-3, MMAP_THRESHOLD)  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     # One BLAS thread: the second core belongs to the event loop and the other processes.
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -278,6 +297,7 @@ def main(argv: list[str] | None = None) -> int:
 
         from .loop import Service, install_signal_handlers
 
+        _tune_malloc()
         if args.record:
             _need_mcap()
         cfg = _load_config(args)
