@@ -362,8 +362,10 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
         L += [f"### Latency at {lat['landmarks']} landmarks, 1x real time", "",
               f"From an IMU sample's publication to the first state received (in this process) whose time includes it, "
               f"{q['count']} samples: p50 {fmt(q['p50'])} ms, p99 {fmt(q['p99'])} ms, p99.9 {fmt(q['p99.9'])} ms, max {fmt(q['max'])} ms. "
-              "The state is published once per 10 ms tick, so a sample waits for the next tick: up to one period "
-              "(a uniform 0-10 ms) is the loop's design, not its load. Bearing frames are fused at the delayed horizon "
+              "The loop wakes on each input and publishes a state for every IMU sample as it arrives "
+              "(`loop.state_on_motion`), predicted from the last fused anchor (fusion runs on its own thread, "
+              "`loop.fusion_thread`); the latency is the wake-up, the output prediction and the transport. "
+              "Bearing frames are fused at the delayed horizon "
               "(`loop.latency`, 0.15 s by default) by design, so that late frames can still be fused at their own time.", ""]
     lr = res.get("long_run")
     if lr:
