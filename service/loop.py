@@ -14,6 +14,7 @@ large map) keeps it out, it still publishes the state from the last fused anchor
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import signal
 import sys
@@ -118,6 +119,18 @@ class Service:
             self._finish()
         finally:
             self._close()
+
+    @contextlib.contextmanager
+    def paused(self, timeout: float = 30.0):
+        """Read the estimator from outside the loop (tests, tools): between two fusion jobs."""
+        worker = self.worker
+        if worker is not None and not worker.try_enter(timeout):
+            raise TimeoutError("the fusion worker did not reach the end of its job")
+        try:
+            yield self.engine
+        finally:
+            if worker is not None:
+                worker.leave()
 
     # Kept for the tests and tools that look at the inputs directly.
     @property

@@ -47,7 +47,8 @@ async def session_through(vehicle_listen, driver_url, tmp_path, before=None, gim
     try:
         await run_with_camera(vehicle, pub)
         await asyncio.sleep(0.5)
-        diag = svc.engine.diagnostics(svc.loop_stats(), svc.input_stats())
+        with svc.paused() as eng:
+            diag = eng.diagnostics(svc.loop_stats(), svc.input_stats())
     finally:
         stop.set()
         await asyncio.wait_for(task, 10)

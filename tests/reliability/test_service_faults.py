@@ -196,7 +196,8 @@ async def test_a_publisher_that_dies_and_returns_is_taken_up_again(endpoint):
         assert svc.engine.state_message(time.monotonic())["status"] == "stale"
         await asyncio.sleep(2.0)
         await publish(2.0)
-        diag = svc.engine.diagnostics({}, {}, time.monotonic())
+        with svc.paused() as eng:
+            diag = eng.diagnostics({}, {}, time.monotonic())
         assert diag["fusion_rejected"].get("imu_outage_rejoined", 0) + diag["fusion_rejected"].get("imu_gap", 0) >= 1
         assert "imu_gap_bridged" in diag["health"]["flags"]
         assert svc.engine.fusion.latest_imu_t > 4.5
