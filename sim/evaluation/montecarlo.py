@@ -11,6 +11,7 @@ share its trajectory error.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import multiprocessing as mp
@@ -42,14 +43,34 @@ class Job:
     causal_spacing: float | None = CAUSAL_SPACING
     #: Folder of finished runs: a job found there is loaded instead of run, so a long evaluation
     #: can be stopped and resumed, or run scenario by scenario and reported at once. The key is the
-    #: job, not the code: empty the folder after changing the estimator or the evaluation.
+    #: job and the code that computes it (``code_digest``): a changed estimator runs again.
     cache: str | None = None
 
     def cache_path(self) -> Path | None:
         if self.cache is None:
             return None
-        key = repr((self.initializers, self.batch, self.causal_spacing)).encode()
+        key = repr((self.initializers, self.batch, self.causal_spacing, code_digest())).encode()
         return Path(self.cache) / f"{self.scenario}-{self.seed}-{hashlib.sha256(key).hexdigest()[:12]}.pkl"
+
+
+#: What a run's numbers depend on: the estimator, the samples, the simulator, its scenarios and
+#: the evaluation itself (paths relative to the source tree).
+CODE_PARTS = ("service/estimator", "service/samples.py", "sim")
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """SHA-256 of the source files a run's numbers depend on (content, not git: it holds for an
+    uncommitted change and for a tree without git)."""
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha256()
+    for part in CODE_PARTS:
+        p = root / part
+        files = [p] if p.is_file() else sorted(f for f in p.rglob("*") if f.suffix in (".py", ".toml") and f.is_file())
+        for f in files:
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def _work(job: Job):

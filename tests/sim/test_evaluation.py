@@ -124,3 +124,23 @@ def test_a_cached_run_is_loaded_instead_of_rerun(tmp_path, short_runs, monkeypat
     assert mc._work(job)[1] == stored[1]
     other = mc.Job("webmap_track", 0, ("constrained",), True, 20.0, str(tmp_path))
     assert other.cache_path() != path  # another spacing is another run
+    # Other code is another run: a changed estimator never reuses what the old one computed.
+    monkeypatch.setattr(mc, "code_digest", lambda: "another estimator")
+    assert job.cache_path() != path
+
+
+def test_the_code_digest_follows_the_estimator_source(tmp_path, monkeypatch):
+    (tmp_path / "service" / "estimator").mkdir(parents=True)
+    (tmp_path / "sim").mkdir()
+    f = tmp_path / "service" / "estimator" / "filter.py"
+    f.write_text("x = 1\n")
+    (tmp_path / "service" / "samples.py").write_text("")
+    monkeypatch.setattr(mc, "__file__", str(tmp_path / "sim" / "evaluation" / "montecarlo.py"))
+    mc.code_digest.cache_clear()
+    try:
+        before = mc.code_digest()
+        f.write_text("x = 2\n")
+        mc.code_digest.cache_clear()
+        assert mc.code_digest() != before
+    finally:
+        mc.code_digest.cache_clear()
