@@ -381,7 +381,7 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
     if acc:
         L += ["## 6. Accuracy per unit of compute", "",
               f"Each initializer on the same simulated runs (seeds {res['accuracy_seeds']}), medians; CPU time of the whole "
-              "filter run (process time), per simulated second. A small run count: docs/results.md has the 50-run evaluation.", "",
+              "filter run (process time), per simulated second. A small run count: docs/results.md has the Monte Carlo evaluation.", "",
               "| scenario | initializer | runs | CPU s per sim s | vehicle position RMSE m | landmark RMSE m |", "|---|---|---|---|---|---|"]
         for r in acc:
             L.append(f"| {r['scenario']} | {r['initializer']} | {r['runs']} | {r['cpu_per_sim_s']:.4f} | "

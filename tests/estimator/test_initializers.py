@@ -65,7 +65,7 @@ def test_constrained_pairs_obey_the_constraint(short_run):
 
 def test_constrained_beats_the_naive_delayed_baselines(short_run):
     # The paper's claim, on a few fixed seeds: a better landmark at initialization, and a better
-    # vehicle estimate. The full 50-run figures are in docs/results.md (bslam eval).
+    # vehicle estimate. The Monte Carlo figures are in docs/results.md (bslam eval).
     sc = short_run.scenario
     init_err, pos = {}, {}
     for name in ("constrained", "parallax-threshold", "first-pair"):
