@@ -220,8 +220,17 @@ else
     rm -f .build-ca.pem
     say "no $HOST_CA; building without an extra CA"
 fi
-# Leave no copy of the CA in the work tree afterwards, whatever happens.
-[ $made_ca = 1 ] && trap 'rm -f "$ROOT/.build-ca.pem"' EXIT
+# The image has no git: the revision it was built from goes in as service/REVISION (gitignored),
+# which service/buildinfo.py reads, so recordings and checkpoints made in the container say it.
+made_rev=0
+if [ ! -e service/REVISION ] && rev=$(git -C "$ROOT" rev-parse HEAD 2>/dev/null); then
+    if [ -n "$(git -C "$ROOT" status --porcelain --untracked-files=no 2>/dev/null)" ]; then rev="$rev+dirty"; fi
+    echo "$rev" > service/REVISION
+    made_rev=1
+    say "revision $rev -> service/REVISION (for the image)"
+fi
+# Leave neither the CA nor the revision file in the work tree afterwards, whatever happens.
+trap '[ $made_ca = 1 ] && rm -f "$ROOT/.build-ca.pem"; [ $made_rev = 1 ] && rm -f "$ROOT/service/REVISION"; true' EXIT
 
 # Tag the build stage too, so that pruning below keeps its cached dependency layer.
 last="${IMAGE##*/}"

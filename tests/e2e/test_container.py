@@ -72,6 +72,10 @@ def test_the_image_serves_the_estimator(image):
     try:
         user = docker("exec", name, "id", "-u").stdout.strip()
         assert user != "0", "the service must not run as root"
+        # The image has no git, yet knows the revision it was built from (service/REVISION).
+        rev = docker("exec", name, "python3", "-c", "from service.buildinfo import git_revision; print(git_revision())").stdout.strip()
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+        assert head and rev.startswith(head), (rev, head)
         assert docker("exec", name, "touch", "/home/bslam/x", check=False).returncode != 0  # read-only
         assert wait_health(name) == "healthy"
         session = open_session(client_config([endpoint]))
