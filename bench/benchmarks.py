@@ -43,6 +43,17 @@ def progress_bar(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, leave=False, file=sys.stderr)
 
 
+#: The parts of a results file, by the --skip name that leaves them out.
+PARTS = {"kernels": ("kernels", "profile"), "service": ("service", "latency"), "long": ("long_run",),
+         "accuracy": ("accuracy_seeds", "accuracy", "accuracy_summary")}
+
+
+def revision() -> str:
+    from service.buildinfo import git_revision
+
+    return git_revision()
+
+
 def machine() -> dict:
     import scipy
 
@@ -290,6 +301,12 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
          f"OPENBLAS_NUM_THREADS={m['OPENBLAS_NUM_THREADS']}. Each figure is the median (and minimum) over repeated calls on "
          "the same restored state; the kernels and the floors are timed round-robin (one call of each per round) and "
          "each ratio is the median of the per-round ratios, so a load on the shared machine falls on both sides alike.", ""]
+    prov = res.get("provenance") or {}
+    if len({(v["command"], v["revision"]) for v in prov.values()}) > 1:  # parts from different runs
+        L += ["Parts measured by different runs (`--merge`):", ""]
+        L += [f"- {part}: `{v['command']}` at {v['revision'][:12]}, load average {v['loadavg'][0]} -> {v['loadavg'][1]}"
+              for part, v in prov.items()]
+        L.append("")
     L += ["## Targets (issue 9)", "", "| target | measured | met |", "|---|---|---|"]
     for name, v, ok in targets(res):
         L.append(f"| {name} | {v} | {'yes' if ok else 'no' if ok is not None else '-'} |")
@@ -407,7 +424,7 @@ def main(argv=None) -> int:
     ap.add_argument("--accuracy-seeds", default="0,1,2")
     ap.add_argument("--accuracy-scenarios", default="webmap,densemap")
     ap.add_argument("--accuracy-initializers", default="", help="comma-separated (default: every one)")
-    ap.add_argument("--skip", default="", help="parts to skip: kernels,service,accuracy")
+    ap.add_argument("--skip", default="", help="parts to skip: kernels,service,long,accuracy")
     ap.add_argument("--md", default=str(ROOT / "docs" / "benchmarks.md"))
     ap.add_argument("--json", default=str(ROOT / "docs" / "benchmarks.json"))
     ap.add_argument("--figures", default=str(ROOT / "docs" / "figures"))
@@ -416,6 +433,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--render", metavar="JSON", help="only render the report (markdown, figures) from a results file")
     ap.add_argument("--quick", action="store_true", help="smoke sizes (the test suite's run)")
+    ap.add_argument("--merge", metavar="JSON", help="keep the parts of this results file that this run skips "
+                    "(each part records the command, revision and load it was measured with)")
     args = ap.parse_args(argv)
     if args.quick:
         args.sizes, args.reps, args.filterpy_reps = "10,20", 3, 2
@@ -433,8 +452,20 @@ def main(argv=None) -> int:
         return 0
     show = not args.no_progress
     skip = set(filter(None, args.skip.split(",")))
+    if args.long_seconds <= 0:
+        skip.add("long")
     sizes = [int(v) for v in args.sizes.split(",")]
-    res: dict = {"machine": machine(), "command": " ".join(["bench/benchmarks.py", *(argv if argv is not None else sys.argv[1:])])}
+    command = " ".join(["bench/benchmarks.py", *(argv if argv is not None else sys.argv[1:])])
+    res: dict = {"machine": machine(), "command": command}
+    if args.merge:
+        old = json.loads(Path(args.merge).read_text())
+        for part, keys in PARTS.items():
+            if part in skip:
+                for k in keys:
+                    if k in old:
+                        res[k] = old[k]
+                if part in old.get("provenance", {}):
+                    res.setdefault("provenance", {})[part] = old["provenance"][part]
     t_start = time.perf_counter()
     res["equivalence"] = pk.equivalence()
     if "kernels" not in skip:
@@ -456,12 +487,12 @@ def main(argv=None) -> int:
             lat = sv.run_service(args.latency_landmarks, args.service_seconds)
             lat.pop("rss_series")
         res["latency"] = {"landmarks": lat["landmarks"], "latency_ms": lat["latency_ms"]}
-        if args.long_seconds > 0:
-            bar = progress_bar(int(args.long_seconds), "long run", show)
-            res["long_run"] = sv.run_service(args.long_landmarks, args.long_seconds, rss_every=1.0,
-                                             progress=(bar.update if bar else None))
-            if bar:
-                bar.close()
+    if "long" not in skip:
+        bar = progress_bar(int(args.long_seconds), "long run", show)
+        res["long_run"] = sv.run_service(args.long_landmarks, args.long_seconds, rss_every=1.0,
+                                         progress=(bar.update if bar else None))
+        if bar:
+            bar.close()
     if "accuracy" not in skip:
         seeds = [int(v) for v in args.accuracy_seeds.split(",")]
         res["accuracy_seeds"] = seeds
@@ -470,6 +501,11 @@ def main(argv=None) -> int:
         res["accuracy_summary"] = summarize_accuracy(res["accuracy"])
     res["machine"]["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]
     res["wall_s"] = round(time.perf_counter() - t_start, 1)
+    for part in PARTS:
+        if part not in skip:
+            res.setdefault("provenance", {})[part] = {
+                "command": command, "revision": revision(), "loadavg": [res["machine"]["loadavg_start"],
+                                                                        res["machine"]["loadavg_end"]]}
     notes = Path(args.notes)
     if notes.exists():
         res["notes"] = notes.read_text().strip()

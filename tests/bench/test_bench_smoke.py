@@ -52,3 +52,15 @@ def test_quick_benchmark_writes_the_report(tmp_path):
     for section in ("## Targets", "## 1-2. Kernels", "## 3-5. The service", "### Latency", "## 6. Accuracy"):
         assert section in text
     assert sorted(f.name for f in fig.iterdir()) == ["bench_accuracy.png", "bench_kernels.png", "bench_service.png"]
+    # Re-measuring one part keeps the others, each with where it came from.
+    js2, md2 = tmp_path / "b2.json", tmp_path / "b2.md"
+    cmd2 = [sys.executable, str(ROOT / "bench" / "benchmarks.py"), "--quick", "--no-progress", "--skip",
+            "kernels,service", "--merge", str(js), "--md", str(md2), "--json", str(js2), "--figures", str(fig),
+            "--notes", str(tmp_path / "none.md")]
+    p = subprocess.run(cmd2, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    merged = json.loads(js2.read_text())
+    assert merged["kernels"] == res["kernels"] and merged["service"] == res["service"]
+    assert merged["provenance"]["kernels"] == res["provenance"]["kernels"]
+    assert "--merge" in merged["provenance"]["accuracy"]["command"]
+    assert "Parts measured by different runs" in md2.read_text()
