@@ -267,7 +267,7 @@ class FusionBuffer:
             index, s = self._imu.popleft()
             self.t_fused = s.t
             self._run(self._fuse, index, s)
-        fused = self.anchor[0]
+        fused = self._fused_index if self.executor is None else self._anchor[0]
         while self._recent and self._recent[0][0] <= fused:
             self._recent.popleft()
 
@@ -350,10 +350,15 @@ class FusionBuffer:
                 return None, xv, P
             t = pending.pop(0)[1].t  # the first sample starts the clock, as it will in the filter
         max_dt = filt.config.max_dt
+        longest = self.gap_model.max_bridge + self.max_future + self.latency
         for index, s in pending:
             dt = s.t - t
             if dt <= 0.0:
                 continue
+            if dt > longest:
+                # Samples of a new clock while the fusion worker has not re-anchored yet: the
+                # prediction stops on the old one (the next anchor starts on the new clock).
+                break
             try:
                 steps = self._mean_steps(cache, index, s, t, xv, dt)
                 P_next = P

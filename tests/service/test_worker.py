@@ -115,3 +115,40 @@ def test_an_engine_behind_the_worker_computes_what_the_inline_engine_computes():
     finally:
         w.leave()
         w.close()
+
+
+def test_a_new_clock_waiting_behind_a_job_is_not_predicted_across():
+    """The front re-anchors on a clock 1e6 s ahead while the worker is in a long job: the output
+    predictor must not cross 1e6 s in max_dt steps (2e7 of them) from the old anchor."""
+    import dataclasses
+
+    w = FusionWorker().start()
+    eng = engine()
+    eng = Engine(eng.cfg, log_interval=eng.logger.interval, executor=w)
+    w.after = eng.fusion.publish_anchor
+    release, started = threading.Event(), threading.Event()
+    try:
+        recs = records(honest_run(30.0, seed=5), t_to=8.0)
+        for _, kind, payload in recs:
+            eng.ingest(kind, payload)
+        assert w.wait_idle(WAIT)
+        w.submit(lambda: (started.set(), release.wait(WAIT)))
+        assert started.wait(WAIT)
+        t_last = eng.fusion.latest_imu_t
+        for k in range(1, 13):  # rejoin_after (10) consistent samples on the new clock
+            s = protocol.ImuSample(t_last + 1e6 + 0.01 * k, 0.0, 0.0, 0.0)
+            eng.ingest("imu", protocol.encode_imu([dataclasses.replace(s)]))
+        out: list = []
+        th = threading.Thread(target=lambda: out.append(eng.fusion.output()), daemon=True)
+        th.start()
+        th.join(WAIT)
+        assert not th.is_alive(), "the output predictor is crossing the clock change"
+        t, xv, P = out[0]
+        assert t is not None and t < t_last + 1.0 and np.all(np.isfinite(P))
+        release.set()
+        assert w.wait_idle(WAIT)
+        t, xv, P = eng.fusion.output()
+        assert t == pytest.approx(t_last + 1e6 + 0.12)  # the new clock, once re-anchored
+    finally:
+        release.set()
+        w.close()
