@@ -82,6 +82,8 @@ def _initializer_body(ini) -> dict:
                         for s in c.stored]}
             for c in ini.candidates.values()
         ]
+        if ini.features:  # early inverse-depth features (initializer.early)
+            out["features"] = [[int(lid), float(t), int(n)] for lid, (t, n) in ini.features.items()]
     elif isinstance(ini, InverseDepthInitializer):
         out["kind"] = "inverse-depth"
         out["features"] = [[int(lid), float(t), int(n)] for lid, (t, n) in ini.features.items()]
@@ -198,6 +200,22 @@ def _unpack(data: bytes, what: str):
         raise
     except Exception as e:  # truncated, extra data, bad bytes: msgpack raises several types
         raise CheckpointError(f"{what}: not valid msgpack ({type(e).__name__}: {e})") from None
+
+
+def _features(items, blocks, landmarks) -> dict:
+    """Inverse-depth features ``[id, first_t, sightings]``, each with its own block in the state."""
+    features = {}
+    for i, item in enumerate(_list(items, "initializer.features")):
+        item = _list(item, f"initializer.features[{i}]")
+        if len(item) != 3:
+            _fail(f"initializer.features[{i}]: expected [id, first_t, sightings]")
+        lid = _int(item[0], f"initializer.features[{i}]")
+        if ("idp", lid) not in blocks or lid in features or lid in landmarks:
+            _fail(f"initializer.features[{i}]: feature {lid} has no block of its own in the state")
+        features[lid] = (_float(item[1], f"initializer.features[{i}]"), _int(item[2], f"initializer.features[{i}]", 0))
+    if {k for k in blocks if k[0] == "idp"} != {("idp", lid) for lid in features}:
+        _fail("state.blocks: inverse-depth blocks without a feature")
+    return features
 
 
 def _dict(v, name, keys) -> dict:
@@ -439,23 +457,18 @@ def _build(body: dict, cfg):
         ini._clone_ids = itertools.count(next_clone)
         ini._n_clones = n_clones
         ini.max_clones = max_clones
-        if any(k[0] == "idp" for k in blocks):
-            _fail("state.blocks: inverse-depth features with a delayed initializer")
+        if ini.feature_params is None:
+            if any(k[0] == "idp" for k in blocks) or ini_b.get("features"):
+                _fail("state.blocks: inverse-depth features with a delayed initializer without early features")
+        else:
+            ini.features = _features(ini_b.get("features", []), blocks, landmarks)
+            if not set(candidates) <= set(ini.features):
+                _fail("initializer.candidates: a candidate without its early feature")
     elif isinstance(ini, InverseDepthInitializer):
         if ini_b["kind"] != "inverse-depth":
             _fail(f"initializer: kind {ini_b['kind']!r} for an inverse-depth initializer")
         _dict(ini_b, "initializer", ("features",))
-        features = {}
-        for i, item in enumerate(_list(ini_b["features"], "initializer.features")):
-            item = _list(item, f"initializer.features[{i}]")
-            if len(item) != 3:
-                _fail(f"initializer.features[{i}]: expected [id, first_t, sightings]")
-            lid = _int(item[0], f"initializer.features[{i}]")
-            if ("idp", lid) not in blocks or lid in features or lid in landmarks:
-                _fail(f"initializer.features[{i}]: feature {lid} has no block of its own in the state")
-            features[lid] = (_float(item[1], f"initializer.features[{i}]"), _int(item[2], f"initializer.features[{i}]", 0))
-        if {k for k in blocks if k[0] == "idp"} != {("idp", lid) for lid in features}:
-            _fail("state.blocks: inverse-depth blocks without a feature")
+        features = _features(ini_b["features"], blocks, landmarks)
         if any(k[0] == "clone" for k in blocks):
             _fail("state.blocks: clones with an inverse-depth initializer")
         ini.features = features

@@ -146,8 +146,9 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "lost_timeout": (_D.lost_timeout, "s", "delayed: a candidate not seen this long is decided now"),
         "max_wait": (_D.max_wait, "s", "delayed: a candidate older than this is decided now"),
         "hopeless_after": (_D.hopeless_after, "", "delayed: sightings after which a candidate with no admissible pair may be evicted when the clone budget is full"),
+        "early": (_D.early, "", "delayed: none, or inverse-depth: a candidate is also an inverse-depth feature whose bearings update the vehicle at once; the pair still decides when to commit (docs/method.md#early-features)"),
         # Inverse depth (Civera): docs/method.md.
-        "rho0": (_I.rho0, "1/m", "inverse-depth: initial inverse depth of a feature"),
+        "rho0": (_I.rho0, "1/m", "inverse-depth (and early features): initial inverse depth of a feature"),
         "sigma_rho": (_I.sigma_rho, "1/m", "inverse-depth: its standard deviation"),
         "linearity_threshold": (_I.linearity_threshold, "", "inverse-depth: convert to a point once the linearity index is under this"),
         "params": ({}, "", "legacy: overrides of the keys above as one table (they win over them)"),
@@ -378,8 +379,13 @@ class ServiceConfig:
 def initializer_args(section: dict) -> dict:
     """The ``initializer`` section as ``make_initializer`` arguments: the chosen initializer's
     own keys, then the legacy ``params`` table over them."""
-    fields = InverseDepthParams if section["name"] == "inverse-depth" else DelayedParams
-    args = {f.name: section[f.name] for f in dataclasses.fields(fields)}
+    if section["name"] == "inverse-depth":
+        keys = list(dataclasses.fields(InverseDepthParams))
+    else:
+        keys = list(dataclasses.fields(DelayedParams))
+        if section["params"].get("early", section["early"]) != "none":  # the features' own keys too
+            keys += dataclasses.fields(InverseDepthParams)
+    args = {f.name: section[f.name] for f in keys}
     return {"name": section["name"], **args, **section["params"]}
 
 

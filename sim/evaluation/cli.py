@@ -39,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     from service.estimator.initializers import NAMES
 
-    p.add_argument("--initializers", default=",".join(NAMES))
+    p.add_argument("--initializers", default=",".join(NAMES),
+                   help="comma-separated; parameters as name+key=value, e.g. constrained+early=inverse-depth")
     p.add_argument(
         "--jacobians",
         default="fej,standard",
@@ -75,10 +76,22 @@ def main(args: argparse.Namespace, command: str) -> int:
 
     if args.runs < 1:
         raise SystemExit("--runs must be >= 1")
+    from service.estimator.initializers import make_initializer
+
+    from .runner import split_variant
+
     inits = tuple(s for s in args.initializers.split(",") if s)
-    for name in inits:
+    for variant in inits:
+        try:
+            name, _, params = split_variant(variant)
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
         if name not in NAMES:
             raise SystemExit(f"unknown initializer {name!r}: choose from {', '.join(NAMES)}")
+        try:
+            make_initializer(name, **params)
+        except ValueError as e:
+            raise SystemExit(f"--initializers {variant!r}: {e}") from None
     modes = [m for m in args.jacobians.split(",") if m]
     for m in modes:
         if m not in ("fej", "standard"):

@@ -409,10 +409,22 @@ def run_causal(run: SimRun, fallback: FilterTrace, spacing: float, phases: dict)
     return summary, ends, solved, masks, sols[-1].result
 
 
-def split_variant(variant: str) -> tuple[str, str]:
-    """``"constrained"`` -> (constrained, fej); ``"constrained@standard"`` -> (.., standard)."""
-    name, _, mode = variant.partition("@")
-    return name, mode or "fej"
+def split_variant(variant: str) -> tuple[str, str, dict]:
+    """``"constrained"`` -> (constrained, fej, {}); ``"constrained@standard"`` -> (.., standard, {});
+    ``"constrained+early=inverse-depth"`` -> (constrained, fej, {"early": "inverse-depth"}):
+    initializer parameters as ``+key=value`` (numbers where they parse as one)."""
+    head, _, mode = variant.partition("@")
+    name, *items = head.split("+")
+    params: dict = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"variant {variant!r}: expected +key=value, got {item!r}")
+        try:
+            params[key] = float(value)
+        except ValueError:
+            params[key] = value
+    return name, mode or "fej", params
 
 
 def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_series: bool = True,
@@ -428,8 +440,8 @@ def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_ser
     run = simulate(scenario, seed)
     traces = {}
     for variant in initializers:
-        name, mode = split_variant(variant)
-        traces[variant] = run_filter(run, name, jacobians=mode)
+        name, mode, params = split_variant(variant)
+        traces[variant] = run_filter(run, name, params, jacobians=mode)
     seen = sightings_by_landmark(run)
     out = {name: metrics(run, tr, seen) for name, tr in traces.items()}
     batch_metrics = None

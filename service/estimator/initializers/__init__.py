@@ -1,6 +1,8 @@
 """Landmark initializers behind one interface; ``make_initializer`` builds one by name."""
 from __future__ import annotations
 
+import dataclasses
+
 from .base import InitRecord, Initializer, Pending
 from .constrained import ConstrainedInitializer
 from .delayed import DelayedParams
@@ -17,10 +19,16 @@ NAMES = (*_DELAYED, "inverse-depth")
 
 
 def make_initializer(name: str, **params) -> Initializer:
-    """An initializer by name, with parameter overrides (unknown names and keys raise)."""
+    """An initializer by name, with parameter overrides (unknown names and keys raise). A delayed
+    initializer with ``early = "inverse-depth"`` also takes the inverse-depth keys."""
     try:
         if name in _DELAYED:
-            return _DELAYED[name](DelayedParams(**params))
+            feature_keys = {f.name for f in dataclasses.fields(InverseDepthParams)}
+            feature = {k: params.pop(k) for k in list(params) if k in feature_keys}
+            delayed = DelayedParams(**params)
+            if feature and delayed.early == "none":
+                raise ValueError(f"initializer {name!r}: {', '.join(feature)} apply only with early = inverse-depth")
+            return _DELAYED[name](delayed, feature_params=InverseDepthParams(**feature))
         if name == "inverse-depth":
             return InverseDepthInitializer(InverseDepthParams(**params))
     except TypeError as e:

@@ -99,12 +99,14 @@ class FilterPort(Protocol):
         ...
 
 
-def require_positive_fields(params) -> None:
-    """Every field of a parameters dataclass must be a finite number > 0."""
+def require_positive_fields(params, skip: tuple[str, ...] = ()) -> None:
+    """Every field of a parameters dataclass (but those in ``skip``) must be a finite number > 0."""
     from dataclasses import fields
     import math
 
     for f in fields(params):
+        if f.name in skip:
+            continue
         v = getattr(params, f.name)
         if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"initializer.{f.name}: must be finite and > 0, got {v!r}")

@@ -12,6 +12,12 @@ removed. The policies differ only in ``admissible`` and ``choose``:
 - ``parallax-threshold``: the first pair that passes the parallax and range constraint;
 - ``constrained``: among the admissible pairs the one of least predicted uncertainty, once that
   is good enough, or when the candidate must be decided.
+
+With ``early = "inverse-depth"`` (docs/method.md#early-features) a candidate is also an
+inverse-depth feature from its first sighting, so every bearing of it updates the vehicle at
+once; the policy still decides when to commit, and the landmark is then the feature converted
+(its bearings are already fused: the pair's Gaussian would count them twice). A feature whose
+candidate is decided without a pair stays a feature and converts by the linearity index.
 """
 from __future__ import annotations
 
@@ -27,9 +33,11 @@ from ..angles import wrap
 from ..triangulation import MIN_ABS_SIN, Intersection
 from ..updater import MeasurementStatus
 from ..vehicle import POSE
+from . import inverse_depth as idf
 from .base import InitRecord, Initializer, Pending, require_positive_fields
 
 NAN = float("nan")
+EARLY = ("none", "inverse-depth")
 
 
 @dataclass(frozen=True)
@@ -73,9 +81,15 @@ class DelayedParams:
     #: Sightings after which a candidate with no admissible pair may be evicted to make room
     #: when the clone budget is full.
     hopeless_after: int = 20
+    #: "inverse-depth": every candidate is also an inverse-depth feature from its first
+    #: sighting, whose bearings update the vehicle before the pair is chosen; "none": the
+    #: candidate's bearings wait for the pair.
+    early: str = "none"
 
     def __post_init__(self) -> None:
-        require_positive_fields(self)
+        require_positive_fields(self, skip=("early",))
+        if self.early not in EARLY:
+            raise ValueError(f"initializer.early: choose one of {', '.join(EARLY)}, got {self.early!r}")
         if self.alpha_min >= math.pi / 2:
             raise ValueError("initializer.alpha_min: must be below pi/2")
         if self.r_min >= self.r_max:
@@ -131,11 +145,16 @@ class DelayedInitializer(Initializer):
     stores_sightings = True
     trigger = "threshold"  # what a choice made at a sighting is called in the init records
 
-    def __init__(self, params: DelayedParams | None = None, max_clones: int | None = None):
+    def __init__(self, params: DelayedParams | None = None, max_clones: int | None = None,
+                 feature_params: idf.InverseDepthParams | None = None):
         super().__init__()
         self.params = params or DelayedParams()
         self.max_clones = max_clones
         self.candidates: dict[int, Candidate] = {}
+        #: With early features: their parameters, and id -> (first_t, sightings) of each feature
+        #: (every candidate has one; a feature outlives a candidate decided without a pair).
+        self.feature_params = (feature_params or idf.InverseDepthParams()) if self.params.early != "none" else None
+        self.features: dict[int, tuple[float, int]] = {}
         self._clone_ids = itertools.count()
         self._n_clones = 0
         #: source id -> (its stored clones, indices of the pair pending() chose among them): the
@@ -152,7 +171,7 @@ class DelayedInitializer(Initializer):
             if name == "candidates":
                 value = {lid: dataclasses.replace(c, stored=[copy.copy(s) for s in c.stored])
                          for lid, c in value.items()}
-            elif name != "params":
+            elif name not in ("params", "feature_params"):
                 value = copy.deepcopy(value, memo)
             new.__dict__[name] = value
         return new
@@ -176,17 +195,20 @@ class DelayedInitializer(Initializer):
 
     # --- the frame ---------------------------------------------------------------------------
     def owns(self, source_id: int) -> bool:
-        return source_id in self.candidates
+        return source_id in self.candidates or source_id in self.features
 
     def process(self, port, t, pan, sigma, unmapped):
         statuses: list[MeasurementStatus] = []
         if self.max_clones is None:
             self.max_clones = port.max_clones
+        if self.feature_params is not None:
+            statuses += self._fuse_features(port, pan, sigma, unmapped)
         for lid, z in unmapped:
             current = Sighting(t, z, pan, sigma, None)
             cand = self.candidates.get(lid)
             if cand is None:
-                statuses.append(self._start(port, lid, current))
+                if lid not in self.features:  # a feature without a candidate waits for linearity
+                    statuses.append(self._start(port, lid, current))
                 continue
             cand.last_t = t
             cand.seen += 1
@@ -209,12 +231,35 @@ class DelayedInitializer(Initializer):
             old = t - cand.first_t > self.params.max_wait
             if lost or old:
                 statuses += self._decide_now(port, cand, "lost" if lost else "max_wait")
+        if self.feature_params is not None:
+            self._convert_linear(port, [lid for lid, _ in unmapped])
         return statuses
+
+    # --- early features ------------------------------------------------------------------------
+    def _fuse_features(self, port, pan, sigma, unmapped) -> list[MeasurementStatus]:
+        rows = []
+        for lid, z in unmapped:
+            if lid in self.features:
+                rows.append(idf.feature_row(port, lid, z, pan, sigma))
+                first_t, n = self.features[lid]
+                self.features[lid] = (first_t, n + 1)
+        return port.fuse(rows)
+
+    def _convert_linear(self, port, ids) -> None:
+        """Features left without a candidate (decided without a pair) convert by Civera's
+        linearity index, as in the inverse-depth initializer."""
+        assert self.feature_params is not None
+        for lid in ids:
+            if lid in self.features and lid not in self.candidates and idf.is_linear(port, lid, self.feature_params):
+                key, p = idf.convert_feature(port, lid)
+                first_t, n = self.features.pop(lid)
+                self._record(port, lid, key, first_t, n, NAN, p, "linearity")
 
     def candidate_count(self) -> int:
         return len(self.candidates)
 
     def shift_time(self, dt: float) -> None:
+        self.features = {lid: (t + dt, n) for lid, (t, n) in self.features.items()}
         for cand in self.candidates.values():
             cand.first_t += dt
             cand.last_t += dt
@@ -224,7 +269,10 @@ class DelayedInitializer(Initializer):
     def pending(self, port) -> list[Pending]:
         """Each candidate's best stored pair, evaluated on the current state. Which pair is best
         is decided again only for a candidate whose stored sightings changed since the last
-        call (O(its pairs)); the others cost one pair each (O(candidates), not O(pairs))."""
+        call (O(its pairs)); the others cost one pair each (O(candidates), not O(pairs)).
+        With early features: each feature, as a point."""
+        if self.feature_params is not None:
+            return [idf.feature_pending(port, lid, first_t, n) for lid, (first_t, n) in self.features.items()]
         out = []
         choices = {}
         for cand in self.candidates.values():
@@ -280,6 +328,12 @@ class DelayedInitializer(Initializer):
         return False
 
     def _start(self, port, lid, current: Sighting) -> MeasurementStatus:
+        if self.feature_params is not None:
+            if port.map_full(extra=len(self.features)):
+                self.counters["map_full"] += 1
+                return _status(current.t, lid, "map_full")
+            idf.start_feature(port, lid, current.z, current.pan, current.sigma, self.feature_params)
+            self.features[lid] = (current.t, 1)
         if not self._make_room(port, 0):
             self.counters["clone_budget_full"] += 1
             return _status(current.t, lid, "clone_budget_full")
@@ -389,17 +443,26 @@ class DelayedInitializer(Initializer):
         if choice is not None:
             self.counters[f"initialized_on_{why}"] += 1
             return self._initialize(port, cand, choice, None, why)
-        self.counters[f"dropped_{why}"] += 1
+        self.counters[f"{'to_feature' if self.feature_params is not None else 'dropped'}_{why}"] += 1
         self._discard(port, cand)
         return []
 
     def _discard(self, port, cand: Candidate) -> None:
+        """The candidate and its clones go; its early feature, if any, stays."""
         port.remove([s.clone for s in cand.stored])  # one pass, not one per clone
         self._n_clones -= len(cand.stored)
         del self.candidates[cand.source_id]
 
     def _initialize(self, port, cand, pair: PairEstimate, current: Sighting | None, trigger: str):
         lid = cand.source_id
+        if self.feature_params is not None:
+            # Every bearing of the candidate is already in the feature: the landmark is the
+            # feature, converted; the pair decided when, and is kept in the record.
+            key, _ = idf.convert_feature(port, lid)
+            first_t, _n = self.features.pop(lid)
+            self._discard(port, cand)
+            self._record(port, lid, key, first_t, cand.seen, pair.ix.parallax, pair.ix.point.copy(), trigger)
+            return [_status(port.t, lid, "initialized")] if current is not None else []
         if port.map_full():
             self.counters["map_full"] += 1
             self._discard(port, cand)
@@ -415,15 +478,21 @@ class DelayedInitializer(Initializer):
         ]
         statuses = port.fuse(rows)
         self._discard(port, cand)
+        self._record(port, lid, key, cand.first_t, cand.seen, pair.ix.parallax, point_from_pair, trigger)
+        if current is not None:
+            statuses.append(_status(port.t, lid, "initialized"))
+        return statuses
+
+    def _record(self, port, lid, key, first_t, sightings, parallax, point_from_pair, trigger) -> None:
         port.map_landmark(
             lid,
             key,
             InitRecord(
                 source_id=lid,
                 t=port.t,
-                first_t=cand.first_t,
-                sightings=cand.seen,
-                parallax=pair.ix.parallax,
+                first_t=first_t,
+                sightings=sightings,
+                parallax=parallax,
                 point_from_pair=point_from_pair,
                 point=port.mean(key),
                 cov=port.cov(key),
@@ -432,9 +501,6 @@ class DelayedInitializer(Initializer):
             ),
         )
         self.counters["initialized"] += 1
-        if current is not None:
-            statuses.append(_status(port.t, lid, "initialized"))
-        return statuses
 
 
 def _index(stored: list[Sighting], s: Sighting) -> int:

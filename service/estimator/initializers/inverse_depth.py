@@ -26,6 +26,57 @@ class InverseDepthParams:
         require_positive_fields(self)
 
 
+def feature_key(lid: int) -> tuple:
+    return ("idp", lid)
+
+
+def feature_row(port, lid: int, z: float, pan: float, sigma: float) -> Row:
+    """The bearing of feature ``lid`` as an update row (vehicle pose and the feature)."""
+    key = feature_key(lid)
+    f = port.mean(key)
+    off = port.offset(key)
+    z_hat, Z_pose, Z_f = idp.predict(port.x[list(POSE)], f, pan)
+    idx = np.array([*POSE, off, off + 1, off + 2, off + 3])
+    return Row(lid, "inverse-depth", idx, np.concatenate([Z_pose, Z_f]), wrap(z - z_hat), sigma**2)
+
+
+def start_feature(port, lid: int, z: float, pan: float, sigma: float, params: InverseDepthParams) -> None:
+    """Append feature ``lid`` from one sighting at the vehicle's current pose."""
+    pose_idx = list(POSE)
+    f, F_pose, F_z = idp.from_sighting(port.x[pose_idx], pan, z, params.rho0)
+    noise = sigma**2 * np.outer(F_z, F_z)
+    noise[3, 3] += params.sigma_rho**2
+    port.add_block(feature_key(lid), f, pose_idx, F_pose, noise)
+
+
+def is_linear(port, lid: int, params: InverseDepthParams) -> bool:
+    """Civera's test: the feature's Cartesian Gaussian is adequate from the current camera."""
+    key = feature_key(lid)
+    f = port.mean(key)
+    sigma_rho = math.sqrt(port.cov(key)[3, 3])
+    return idp.linearity_index(f, sigma_rho, port.x[[POSE[1], POSE[2]]]) < params.linearity_threshold
+
+
+def convert_feature(port, lid: int) -> tuple:
+    """Replace feature ``lid`` by the Cartesian landmark ``("lm", lid)`` (first order, exact
+    cross-covariances); returns its key and the converted point."""
+    key = feature_key(lid)
+    p, P_f = idp.to_point(port.mean(key))
+    new_key = ("lm", lid)
+    port.add_block(new_key, p, port.indices(key), P_f)
+    port.remove([key])
+    return new_key, p
+
+
+def feature_pending(port, lid: int, first_t: float, sightings: int) -> Pending:
+    f = port.mean(feature_key(lid))
+    point = cov = None
+    if f[3] > 0:
+        point, P_f = idp.to_point(f)
+        cov = P_f @ port.cov(feature_key(lid)) @ P_f.T
+    return Pending(lid, sightings, first_t, point, cov)
+
+
 class InverseDepthInitializer(Initializer):
     name = "inverse-depth"
 
@@ -38,49 +89,30 @@ class InverseDepthInitializer(Initializer):
         return source_id in self.features
 
     def process(self, port, t, pan, sigma, unmapped):
-        x = port.x
-        pose_idx = list(POSE)
         rows, new = [], []
         for lid, z in unmapped:
             if lid in self.features:
-                f = port.mean(("idp", lid))
-                off = port.offset(("idp", lid))
-                z_hat, Z_pose, Z_f = idp.predict(x[pose_idx], f, pan)
-                idx = np.array([*POSE, off, off + 1, off + 2, off + 3])
-                rows.append(
-                    Row(lid, "inverse-depth", idx, np.concatenate([Z_pose, Z_f]), wrap(z - z_hat), sigma**2)
-                )
+                rows.append(feature_row(port, lid, z, pan, sigma))
                 first_t, n = self.features[lid]
                 self.features[lid] = (first_t, n + 1)
             else:
                 new.append((lid, z))
         statuses = port.fuse(rows)
-        x = port.x  # moved by the update
-        for lid, z in new:
+        for lid, z in new:  # from the pose the update moved
             if port.map_full(extra=len(self.features)):
                 self.counters["map_full"] += 1
                 continue
-            f, F_pose, F_z = idp.from_sighting(x[pose_idx], pan, z, self.params.rho0)
-            noise = sigma**2 * np.outer(F_z, F_z)
-            noise[3, 3] += self.params.sigma_rho**2
-            port.add_block(("idp", lid), f, pose_idx, F_pose, noise)
+            start_feature(port, lid, z, pan, sigma, self.params)
             self.features[lid] = (t, 1)
             self.counters["started"] += 1
         self._convert_linear(port, [r.source_id for r in rows])
         return statuses
 
     def _convert_linear(self, port, ids) -> None:
-        cam = port.x[[POSE[1], POSE[2]]]
         for lid in ids:
-            key = ("idp", lid)
-            f = port.mean(key)
-            sigma_rho = math.sqrt(port.cov(key)[3, 3])
-            if idp.linearity_index(f, sigma_rho, cam) >= self.params.linearity_threshold:
+            if not is_linear(port, lid, self.params):
                 continue
-            p, P_f = idp.to_point(f)
-            new_key = ("lm", lid)
-            port.add_block(new_key, p, port.indices(key), P_f)
-            port.remove([key])
+            new_key, p = convert_feature(port, lid)
             first_t, n = self.features.pop(lid)
             port.map_landmark(
                 lid,
@@ -107,12 +139,4 @@ class InverseDepthInitializer(Initializer):
         self.features = {lid: (t + dt, n) for lid, (t, n) in self.features.items()}
 
     def pending(self, port) -> list[Pending]:
-        out = []
-        for lid, (first_t, n) in self.features.items():
-            f = port.mean(("idp", lid))
-            point = cov = None
-            if f[3] > 0:
-                point, P_f = idp.to_point(f)
-                cov = P_f @ port.cov(("idp", lid)) @ P_f.T
-            out.append(Pending(lid, n, first_t, point, cov))
-        return out
+        return [feature_pending(port, lid, first_t, n) for lid, (first_t, n) in self.features.items()]
