@@ -16,7 +16,9 @@ def run():
 
 
 def make_cfg(initializer="constrained", **sections):
-    over = {"initializer": {"name": initializer}}
+    """``name+early``: that initializer with early inverse-depth features (initializer.early)."""
+    name, early = initializer.split("+")[0], initializer.endswith("+early")
+    over = {"initializer": {"name": name, **({"early": "inverse-depth"} if early else {})}}
     over.update(sections)
     return config.load(env={}, overrides=over)
 

@@ -11,7 +11,7 @@ from service.samples import ImuSample
 
 from .conftest import feed, filter_after, make_cfg
 
-INITIALIZERS = ["constrained", "parallax-threshold", "first-pair", "inverse-depth"]
+INITIALIZERS = ["constrained", "parallax-threshold", "first-pair", "inverse-depth", "constrained+early"]
 
 
 def assert_same_filter(a, b):
@@ -40,6 +40,7 @@ def assert_same_filter(a, b):
                 (s.t, s.z, s.pan, s.sigma, s.clone) for s in cb.stored]
         assert ia._n_clones == ib._n_clones and ia.max_clones == ib.max_clones
         assert repr(ia._clone_ids) == repr(ib._clone_ids)
+        assert ia.features == ib.features
     else:
         assert ia.features == ib.features
 
@@ -47,6 +48,8 @@ def assert_same_filter(a, b):
 @pytest.mark.parametrize("initializer", INITIALIZERS)
 def test_round_trip_is_bit_identical_and_continues_identically(run, tmp_path, initializer):
     cfg, filt, seq = filter_after(run, 25.0, initializer)
+    if initializer.endswith("+early"):
+        assert filt.initializer.features
     assert filt.landmarks and filt.state._phi is not None
     if initializer != "first-pair":  # it decides at the second sighting: rarely anything pending
         assert filt.initializer.candidate_count()
