@@ -128,6 +128,12 @@ class Initializer(ABC):
     def pending(self, port: FilterPort) -> list[Pending]:
         """The landmarks still being initialized."""
 
+    @property
+    def keeps_features(self) -> bool:
+        """Its pending landmarks are inverse-depth features in the state (estimates fused like
+        the map's, worth scoring), not candidates waiting outside it."""
+        return False
+
     def owns(self, source_id: int) -> bool:
         """True while this initializer tracks ``source_id`` (it is not yet a map landmark)."""
         return False

@@ -85,6 +85,10 @@ class InverseDepthInitializer(Initializer):
         self.params = params or InverseDepthParams()
         self.features: dict[int, tuple[float, int]] = {}  # id -> (first_t, sightings)
 
+    @property
+    def keeps_features(self) -> bool:
+        return True
+
     def owns(self, source_id: int) -> bool:
         return source_id in self.features
 
