@@ -44,6 +44,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("dir")
     ap.add_argument("--robots", default="1,2")
+    ap.add_argument("--only", help="comma-separated runs to make (e.g. constrained,constrained+early,inverse-depth): a quick look, no figures")
     ap.add_argument("--json", required=True)
     ap.add_argument("--figures", help="directory for mrclam_*.png")
     ap.add_argument("--markdown", action="store_true", help="only print the table of an existing --json")
@@ -58,10 +59,15 @@ def main() -> int:
         ds = mrclam.load(args.dir, robot)
         # With range every new landmark is placed from its first range and bearing: the
         # initializer never acts, so one range-bearing run per robot is the yardstick.
-        runs = [*((n, False, "fej", None) for n in NAMES), ("inverse-depth", False, "standard", None),
+        runs = [*((n, False, "fej", None) for n in NAMES), ("constrained+early", False, "fej", None),
+                ("inverse-depth", False, "standard", None),
                 ("inverse-depth", False, "fej", mrclam.ODOMETRY_SCALE_MEAN), ("constrained", True, "fej", None)]
+        if args.only:
+            runs = [r for r in runs if r[0] in args.only.split(",") and not r[1] and r[2] == "fej" and r[3] is None]
         for init, with_range, jacobians, scale in runs:
-            rc = mrclam.RunConfig(initializer=init, with_range=with_range, jacobians=jacobians, odometry_scale=scale)
+            name, early = init.removesuffix("+early"), "inverse-depth" if init.endswith("+early") else "none"
+            rc = mrclam.RunConfig(initializer=name, early=early, with_range=with_range, jacobians=jacobians,
+                                  odometry_scale=scale)
             t = time.perf_counter()
             rr = mrclam.run(ds, rc)
             res = mrclam.result_json(ds, rc, rr)
