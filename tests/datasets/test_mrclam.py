@@ -118,3 +118,18 @@ def test_bearings_only_inverse_depth_maps_the_excerpt_through_the_command(data_d
     row = res["landmarks"][0]
     assert len(row) == 6 and row[3] > 0 and row[5] > 0 and row[3] * row[5] > row[4] ** 2
     assert res["with_range"] is False and res["counters"]["measurement_other_robot"] > 0
+
+
+def test_constrained_with_early_features_maps_the_excerpt_where_plain_constrained_maps_none(data_dir, capsys):
+    # Measured on this excerpt: plain constrained maps none (no pair passes the constraint,
+    # docs/real-data.md); with early features the candidates, decided without a pair, stay
+    # features and convert by the linearity index: 4 landmarks, map RMSE 0.295 m, as inverse
+    # depth. Bounds as for inverse depth above.
+    out = data_dir / "map.json"
+    assert bslam(["dataset", "mrclam", str(data_dir), "--robot", "1", "--initializer", "constrained",
+                  "--early", "inverse-depth", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["initializer"] == "constrained+early=inverse-depth"
+    s = res["score"]
+    assert s["mapped"] >= 3 and s["rmse"] < 0.4
+    assert res["inverse_depth_at_end"]  # the features not yet converted are reported beside the map
