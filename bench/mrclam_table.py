@@ -65,8 +65,10 @@ def main() -> int:
         if args.only:
             runs = [r for r in runs if r[0] in args.only.split(",") and not r[1] and r[2] == "fej" and r[3] is None]
         for init, with_range, jacobians, scale in runs:
-            name, early = init.removesuffix("+early"), "inverse-depth" if init.endswith("+early") else "none"
-            rc = mrclam.RunConfig(initializer=name, early=early, with_range=with_range, jacobians=jacobians,
+            # "+early": the hybrid, early features kept when no pair comes (docs/method.md#inverse-depth-features)
+            features = "inverse-depth" if init.endswith("+early") else None
+            rc = mrclam.RunConfig(initializer=init.removesuffix("+early"), early=features or "none",
+                                  unpaired=features or "drop", with_range=with_range, jacobians=jacobians,
                                   odometry_scale=scale)
             t = time.perf_counter()
             rr = mrclam.run(ds, rc)

@@ -146,7 +146,8 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "lost_timeout": (_D.lost_timeout, "s", "delayed: a candidate not seen this long is decided now"),
         "max_wait": (_D.max_wait, "s", "delayed: a candidate older than this is decided now"),
         "hopeless_after": (_D.hopeless_after, "", "delayed: sightings after which a candidate with no admissible pair may be evicted when the clone budget is full"),
-        "early": (_D.early, "", "delayed: none, or inverse-depth: a candidate is also an inverse-depth feature whose bearings update the vehicle at once; the pair still decides when to commit (docs/method.md#early-features)"),
+        "early": (_D.early, "", "delayed: none, or inverse-depth: a candidate is also an inverse-depth feature whose bearings update the vehicle at once; the pair still decides when to commit (docs/method.md#inverse-depth-features)"),
+        "unpaired": (_D.unpaired, "", "delayed: a candidate decided without an admissible pair is dropped (drop), or becomes an inverse-depth feature from its stored sightings (inverse-depth)"),
         # Inverse depth (Civera): docs/method.md.
         "rho0": (_I.rho0, "1/m", "inverse-depth (and early features): initial inverse depth of a feature"),
         "sigma_rho": (_I.sigma_rho, "1/m", "inverse-depth: its standard deviation"),
@@ -383,7 +384,8 @@ def initializer_args(section: dict) -> dict:
         keys = list(dataclasses.fields(InverseDepthParams))
     else:
         keys = list(dataclasses.fields(DelayedParams))
-        if section["params"].get("early", section["early"]) != "none":  # the features' own keys too
+        chosen = {k: section["params"].get(k, section[k]) for k in ("early", "unpaired")}
+        if DelayedParams(**chosen).uses_features:  # the features' own keys too
             keys += dataclasses.fields(InverseDepthParams)
     args = {f.name: section[f.name] for f in keys}
     return {"name": section["name"], **args, **section["params"]}

@@ -64,13 +64,14 @@ INITIALIZER_PARAMS = {
 }
 
 
-def initializer_params(name: str, early: str = "none") -> dict:
-    """The thresholds of ``name``; a delayed one with early features gets the features' too."""
+def initializer_params(name: str, early: str = "none", unpaired: str = "drop") -> dict:
+    """The thresholds of ``name``; a delayed one with inverse-depth features (``early``,
+    ``unpaired``) gets the features' too."""
     if name == "inverse-depth":
         return dict(INITIALIZER_PARAMS["inverse-depth"])
     out = dict(INITIALIZER_PARAMS["delayed"])
-    if early != "none":
-        out.update(INITIALIZER_PARAMS["inverse-depth"], early=early)
+    if early != "none" or unpaired != "drop":
+        out.update(INITIALIZER_PARAMS["inverse-depth"], early=early, unpaired=unpaired)
     return out
 
 
@@ -237,6 +238,7 @@ class RunConfig:
     range_for: float | None = None
     initializer_params: dict | None = None  # None: INITIALIZER_PARAMS for the initializer
     early: str = "none"  # a delayed initializer's early features (initializer.early)
+    unpaired: str = "drop"  # and what its candidates decided without a pair become (initializer.unpaired)
 
 
 @dataclass
@@ -259,7 +261,7 @@ def run(ds: Dataset, rc: RunConfig, progress=None) -> RunResult:
         # The robot's starting frame is the map's frame: it starts at the origin, known.
         P0_sigma=(1e-4, 1e-3, 1e-3, 1e-4, 1e-4),
     )
-    params = initializer_params(rc.initializer, rc.early) if rc.initializer_params is None else rc.initializer_params
+    params = initializer_params(rc.initializer, rc.early, rc.unpaired) if rc.initializer_params is None else rc.initializer_params
     init = make_initializer(rc.initializer, **params)
     filt = EkfSlam(cfg, init, motion=OdometryMotion(rc.odometry_density, scale_of(ds, rc)),
                    updates=[BearingUpdate(rc.sigma_range)])
@@ -392,7 +394,8 @@ def result_json(ds: Dataset, rc: RunConfig, rr: RunResult) -> dict:
         "inverse_depth_at_end": _rows(features),
         "frame": "the robot's starting frame (x forward, y left, origin at its start); covariance in m^2",
         "robot": ds.robot,
-        "initializer": rc.initializer + ("" if rc.early == "none" else f"+early={rc.early}"),
+        "initializer": rc.initializer + ("" if rc.early == "none" else f"+early={rc.early}")
+        + ("" if rc.unpaired == "drop" else f"+unpaired={rc.unpaired}"),
         "with_range": rc.with_range,
         "noise": {"sigma_bearing": rc.sigma_bearing, "sigma_range": rc.sigma_range,
                   "odometry_density": list(rc.odometry_density), "odometry_scale": list(scale_of(ds, rc))},

@@ -18,7 +18,7 @@ def run():
 def make_cfg(initializer="constrained", **sections):
     """``name+early``: that initializer with early inverse-depth features (initializer.early)."""
     name, early = initializer.split("+")[0], initializer.endswith("+early")
-    over = {"initializer": {"name": name, **({"early": "inverse-depth"} if early else {})}}
+    over = {"initializer": {"name": name, **({"early": "inverse-depth", "unpaired": "inverse-depth"} if early else {})}}
     over.update(sections)
     return config.load(env={}, overrides=over)
 

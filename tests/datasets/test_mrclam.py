@@ -127,9 +127,9 @@ def test_constrained_with_early_features_maps_the_excerpt_where_plain_constraine
     # depth. Bounds as for inverse depth above.
     out = data_dir / "map.json"
     assert bslam(["dataset", "mrclam", str(data_dir), "--robot", "1", "--initializer", "constrained",
-                  "--early", "inverse-depth", "--out", str(out)]) == 0
+                  "--early", "inverse-depth", "--unpaired", "inverse-depth", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
-    assert res["initializer"] == "constrained+early=inverse-depth"
+    assert res["initializer"] == "constrained+early=inverse-depth+unpaired=inverse-depth"
     s = res["score"]
     assert s["mapped"] >= 3 and s["rmse"] < 0.4
     assert res["inverse_depth_at_end"]  # the features not yet converted are reported beside the map

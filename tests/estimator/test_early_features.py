@@ -16,7 +16,7 @@ from sim.evaluation.runner import filter_config_for
 from sim.scenario import load_scenario
 from sim.simulate import simulate
 
-EARLY = {"early": "inverse-depth"}
+EARLY = {"early": "inverse-depth", "unpaired": "inverse-depth"}
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,7 @@ def short_run():
     return simulate(dataclasses.replace(load_scenario("webmap"), duration_max=90.0), 21)
 
 
-def assert_whole(filt):
+def assert_whole(filt, early=True):
     """Every block belongs to what the initializer and the map say it does, and P is a
     covariance."""
     init = filt.initializer
@@ -33,7 +33,10 @@ def assert_whole(filt):
     assert filt.state.n == 5 + sum(sizes[k[0]] for k in keys)
     assert {k[1] for k in keys if k[0] == "lm"} == set(filt.landmarks)
     assert {k[1] for k in keys if k[0] == "idp"} == set(init.features)
-    assert set(init.candidates) <= set(init.features)  # every candidate has its feature
+    if early:
+        assert set(init.candidates) <= set(init.features)  # every candidate has its feature
+    else:
+        assert not set(init.candidates) & set(init.features)  # a feature only once the candidate is decided
     assert not set(init.features) & set(filt.landmarks)
     assert sum(k[0] == "clone" for k in keys) == sum(len(c.stored) for c in init.candidates.values())
     P = filt.state.P
@@ -128,3 +131,20 @@ def test_a_failure_after_the_commit_rolls_the_frame_back_whole(short_run):
     for e in events[i:]:
         seq.add(e)
     assert_whole(filt)
+
+
+def test_without_early_features_an_unpaired_candidate_becomes_a_feature_from_its_sightings():
+    """``unpaired = "inverse-depth"`` alone: a candidate lost without an admissible pair (common
+    with a fixed forward camera) becomes a feature built from its stored sightings, its clones
+    go, and later bearings of it are fused against the feature."""
+    run = simulate(dataclasses.replace(load_scenario("webmap_forward"), duration_max=120.0), 3)
+    filt = EkfSlam(filter_config_for(run), make_initializer("constrained", unpaired="inverse-depth"), t0=0.0)
+    seq = Sequencer(filt)
+    fused_features = 0
+    for e in run.events():
+        for res in seq.add(e):
+            fused_features += sum(s.kind == "inverse-depth" and s.fused for s in res.statuses)
+    init = filt.initializer
+    assert init.counters["to_feature_lost"] > 0 and init.features
+    assert fused_features > 0
+    assert_whole(filt, early=False)

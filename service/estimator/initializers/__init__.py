@@ -20,14 +20,15 @@ NAMES = (*_DELAYED, "inverse-depth")
 
 def make_initializer(name: str, **params) -> Initializer:
     """An initializer by name, with parameter overrides (unknown names and keys raise). A delayed
-    initializer with ``early = "inverse-depth"`` also takes the inverse-depth keys."""
+    initializer with inverse-depth features (``early`` or ``unpaired``) also takes their keys."""
     try:
         if name in _DELAYED:
             feature_keys = {f.name for f in dataclasses.fields(InverseDepthParams)}
             feature = {k: params.pop(k) for k in list(params) if k in feature_keys}
             delayed = DelayedParams(**params)
-            if feature and delayed.early == "none":
-                raise ValueError(f"initializer {name!r}: {', '.join(feature)} apply only with early = inverse-depth")
+            if feature and not delayed.uses_features:
+                raise ValueError(f"initializer {name!r}: {', '.join(feature)} apply only with inverse-depth features "
+                                 "(early or unpaired = inverse-depth)")
             return _DELAYED[name](delayed, feature_params=InverseDepthParams(**feature))
         if name == "inverse-depth":
             return InverseDepthInitializer(InverseDepthParams(**params))

@@ -13,11 +13,13 @@ removed. The policies differ only in ``admissible`` and ``choose``:
 - ``constrained``: among the admissible pairs the one of least predicted uncertainty, once that
   is good enough, or when the candidate must be decided.
 
-With ``early = "inverse-depth"`` (docs/method.md#early-features) a candidate is also an
-inverse-depth feature from its first sighting, so every bearing of it updates the vehicle at
-once; the policy still decides when to commit, and the landmark is then the feature converted
-(its bearings are already fused: the pair's Gaussian would count them twice). A feature whose
-candidate is decided without a pair stays a feature and converts by the linearity index.
+Two options bring in inverse-depth features (docs/method.md#inverse-depth-features):
+``unpaired = "inverse-depth"``: a candidate decided without an admissible pair becomes a
+feature built from its stored sightings instead of being dropped with them; ``early =
+"inverse-depth"``: a candidate is a feature from its first sighting, so every bearing of it
+updates the vehicle at once, and the landmark the policy commits is then the feature converted
+(its bearings are already fused: the pair's Gaussian would count them twice). A feature without
+a candidate converts by the linearity index, as in the inverse-depth initializer.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ from .base import InitRecord, Initializer, Pending, require_positive_fields
 
 NAN = float("nan")
 EARLY = ("none", "inverse-depth")
+UNPAIRED = ("drop", "inverse-depth")
 
 
 @dataclass(frozen=True)
@@ -85,15 +88,24 @@ class DelayedParams:
     #: sighting, whose bearings update the vehicle before the pair is chosen; "none": the
     #: candidate's bearings wait for the pair.
     early: str = "none"
+    #: A candidate decided without an admissible pair: "drop" it with its stored bearings, or
+    #: make it an "inverse-depth" feature from them (converted later by the linearity index).
+    unpaired: str = "drop"
 
     def __post_init__(self) -> None:
-        require_positive_fields(self, skip=("early",))
+        require_positive_fields(self, skip=("early", "unpaired"))
         if self.early not in EARLY:
             raise ValueError(f"initializer.early: choose one of {', '.join(EARLY)}, got {self.early!r}")
+        if self.unpaired not in UNPAIRED:
+            raise ValueError(f"initializer.unpaired: choose one of {', '.join(UNPAIRED)}, got {self.unpaired!r}")
         if self.alpha_min >= math.pi / 2:
             raise ValueError("initializer.alpha_min: must be below pi/2")
         if self.r_min >= self.r_max:
             raise ValueError("initializer.r_min: must be below r_max")
+
+    @property
+    def uses_features(self) -> bool:
+        return self.early != "none" or self.unpaired != "drop"
 
 
 @dataclass(slots=True)
@@ -153,7 +165,7 @@ class DelayedInitializer(Initializer):
         self.candidates: dict[int, Candidate] = {}
         #: With early features: their parameters, and id -> (first_t, sightings) of each feature
         #: (every candidate has one; a feature outlives a candidate decided without a pair).
-        self.feature_params = (feature_params or idf.InverseDepthParams()) if self.params.early != "none" else None
+        self.feature_params = (feature_params or idf.InverseDepthParams()) if self.params.uses_features else None
         self.features: dict[int, tuple[float, int]] = {}
         self._clone_ids = itertools.count()
         self._n_clones = 0
@@ -274,12 +286,12 @@ class DelayedInitializer(Initializer):
         """Each candidate's best stored pair, evaluated on the current state. Which pair is best
         is decided again only for a candidate whose stored sightings changed since the last
         call (O(its pairs)); the others cost one pair each (O(candidates), not O(pairs)).
-        With early features: each feature, as a point."""
-        if self.feature_params is not None:
-            return [idf.feature_pending(port, lid, first_t, n) for lid, (first_t, n) in self.features.items()]
+        With inverse-depth features: each feature, as a point."""
         out = []
         choices = {}
         for cand in self.candidates.values():
+            if cand.source_id in self.features:
+                continue  # listed below
             best = None
             if len(cand.stored) >= 2:
                 key = tuple(s.clone for s in cand.stored)
@@ -303,6 +315,7 @@ class DelayedInitializer(Initializer):
                 )
             )
         self._pending_choice = choices
+        out += [idf.feature_pending(port, lid, first_t, n) for lid, (first_t, n) in self.features.items()]
         return out
 
     # --- internals ---------------------------------------------------------------------------
@@ -326,13 +339,13 @@ class DelayedInitializer(Initializer):
                           key=lambda c: -c.seen)
         for cand in hopeless[:4]:
             if not self._admissible_stored_pairs(port, cand):
-                self._discard(port, cand)
+                self._unpaired(port, cand)
                 self.counters["evicted_hopeless"] += 1
                 return True
         return False
 
     def _start(self, port, lid, current: Sighting) -> MeasurementStatus:
-        if self.feature_params is not None:
+        if self.params.early != "none":
             if port.map_full(extra=len(self.features)):
                 self.counters["map_full"] += 1
                 return _status(current.t, lid, "map_full")
@@ -447,9 +460,33 @@ class DelayedInitializer(Initializer):
         if choice is not None:
             self.counters[f"initialized_on_{why}"] += 1
             return self._initialize(port, cand, choice, None, why)
-        self.counters[f"{'to_feature' if self.feature_params is not None else 'dropped'}_{why}"] += 1
+        self.counters[f"{'to_feature' if self.params.unpaired != 'drop' else 'dropped'}_{why}"] += 1
+        return self._unpaired(port, cand)
+
+    def _unpaired(self, port, cand: Candidate) -> list[MeasurementStatus]:
+        """A candidate decided without a pair: its clones go; it stays (or becomes) an
+        inverse-depth feature if ``unpaired`` says so, and is dropped otherwise."""
+        lid = cand.source_id
+        statuses: list[MeasurementStatus] = []
+        if self.params.unpaired == "drop":
+            if lid in self.features:
+                port.remove([idf.feature_key(lid)])
+                del self.features[lid]
+        elif lid not in self.features:
+            assert self.feature_params is not None
+            if port.map_full(extra=len(self.features)):
+                self.counters["map_full"] += 1
+            else:
+                # The feature from the first stored sighting, then every other stored bearing
+                # fused against it from its own clone: no stored bearing is lost. One at a
+                # time, in order, as they would have come: each relinearizes the depth.
+                first, *rest = cand.stored
+                idf.start_feature(port, lid, first.z, first.pan, first.sigma, self.feature_params, clone=first.clone)
+                for s in rest:
+                    statuses += port.fuse([idf.feature_row(port, lid, s.z, s.pan, s.sigma, clone=s.clone)])
+                self.features[lid] = (cand.first_t, cand.seen)
         self._discard(port, cand)
-        return []
+        return statuses
 
     def _discard(self, port, cand: Candidate) -> None:
         """The candidate and its clones go; its early feature, if any, stays."""
@@ -459,7 +496,7 @@ class DelayedInitializer(Initializer):
 
     def _initialize(self, port, cand, pair: PairEstimate, current: Sighting | None, trigger: str):
         lid = cand.source_id
-        if self.feature_params is not None:
+        if lid in self.features:
             # Every bearing of the candidate is already in the feature: the landmark is the
             # feature, converted; the pair decided when, and is kept in the record.
             key, _ = idf.convert_feature(port, lid)

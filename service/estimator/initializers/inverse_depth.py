@@ -30,19 +30,27 @@ def feature_key(lid: int) -> tuple:
     return ("idp", lid)
 
 
-def feature_row(port, lid: int, z: float, pan: float, sigma: float) -> Row:
-    """The bearing of feature ``lid`` as an update row (vehicle pose and the feature)."""
+def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None) -> Row:
+    """The bearing of feature ``lid`` as an update row: seen from the vehicle, or from the pose
+    clone ``clone`` (a stored sighting)."""
     key = feature_key(lid)
     f = port.mean(key)
     off = port.offset(key)
-    z_hat, Z_pose, Z_f = idp.predict(port.x[list(POSE)], f, pan)
-    idx = np.array([*POSE, off, off + 1, off + 2, off + 3])
+    if clone is None:
+        pose_idx, pose = POSE, port.x[list(POSE)]
+    else:
+        o = port.offset(clone)
+        pose_idx, pose = (o, o + 1, o + 2), port.mean(clone)
+    z_hat, Z_pose, Z_f = idp.predict(pose, f, pan)
+    idx = np.array([*pose_idx, off, off + 1, off + 2, off + 3])
     return Row(lid, "inverse-depth", idx, np.concatenate([Z_pose, Z_f]), wrap(z - z_hat), sigma**2)
 
 
-def start_feature(port, lid: int, z: float, pan: float, sigma: float, params: InverseDepthParams) -> None:
-    """Append feature ``lid`` from one sighting at the vehicle's current pose."""
-    pose_idx = list(POSE)
+def start_feature(port, lid: int, z: float, pan: float, sigma: float, params: InverseDepthParams,
+                  clone=None) -> None:
+    """Append feature ``lid`` from one sighting at the vehicle's current pose, or at the pose
+    clone ``clone``."""
+    pose_idx = list(POSE) if clone is None else list(port.indices(clone))
     f, F_pose, F_z = idp.from_sighting(port.x[pose_idx], pan, z, params.rho0)
     noise = sigma**2 * np.outer(F_z, F_z)
     noise[3, 3] += params.sigma_rho**2
