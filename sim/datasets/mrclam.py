@@ -374,10 +374,9 @@ def features_at_end(filt: EkfSlam) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     first-order covariance. They are not in the map (the score counts converted landmarks only);
     they are reported beside it, since they are estimates in the state, fused like the rest."""
     out = {}
-    if filt.initializer.keeps_features:
-        for p in filt.pending():
-            if p.point is not None and np.all(np.isfinite(p.cov)):
-                out[p.source_id] = (p.point.copy(), p.cov.copy())
+    for p in filt.pending():
+        if p.feature and p.point is not None and np.all(np.isfinite(p.cov)):
+            out[p.source_id] = (p.point.copy(), p.cov.copy())
     return out
 
 

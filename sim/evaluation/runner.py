@@ -102,8 +102,8 @@ def run_filter(run: SimRun, initializer: str, init_params: dict | None = None, *
             nis += [s.nis for s in res.statuses if s.kind == "landmark"]
     runtime = time.perf_counter() - start
     features, features_unplaced = {}, 0
-    if filt.initializer.keeps_features:
-        for p in filt.pending():
+    for p in filt.pending():
+        if p.feature:
             if p.point is None:
                 features_unplaced += 1
             else:

@@ -39,6 +39,9 @@ def assert_whole(filt, early=True):
         assert not set(init.candidates) & set(init.features)  # a feature only once the candidate is decided
     assert not set(init.features) & set(filt.landmarks)
     assert sum(k[0] == "clone" for k in keys) == sum(len(c.stored) for c in init.candidates.values())
+    # What is pending says which are features in the state (the evaluation scores those only).
+    pending = {p.source_id: p.feature for p in filt.pending()}
+    assert pending == {lid: lid in init.features for lid in {*init.candidates, *init.features}}
     P = filt.state.P
     np.testing.assert_allclose(P, P.T, atol=1e-12)
     d = 1.0 / np.sqrt(np.diag(P))

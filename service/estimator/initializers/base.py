@@ -28,6 +28,9 @@ class Pending:
     first_t: float
     point: np.ndarray | None  # best current estimate, if any
     cov: np.ndarray | None
+    #: An inverse-depth feature in the state (an estimate fused like the map's, worth scoring),
+    #: not a candidate waiting outside it with its best pair.
+    feature: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -128,13 +131,7 @@ class Initializer(ABC):
     def pending(self, port: FilterPort) -> list[Pending]:
         """The landmarks still being initialized."""
 
-    @property
-    def keeps_features(self) -> bool:
-        """Its pending landmarks are inverse-depth features in the state (estimates fused like
-        the map's, worth scoring), not candidates waiting outside it."""
-        return False
-
-    def owns(self, source_id: int) -> bool:
+def owns(self, source_id: int) -> bool:
         """True while this initializer tracks ``source_id`` (it is not yet a map landmark)."""
         return False
 

@@ -206,10 +206,6 @@ class DelayedInitializer(Initializer):
         raise NotImplementedError
 
     # --- the frame ---------------------------------------------------------------------------
-    @property
-    def keeps_features(self) -> bool:
-        return self.feature_params is not None
-
     def owns(self, source_id: int) -> bool:
         return source_id in self.candidates or source_id in self.features
 

@@ -82,7 +82,7 @@ def feature_pending(port, lid: int, first_t: float, sightings: int) -> Pending:
     if f[3] > 0:
         point, P_f = idp.to_point(f)
         cov = P_f @ port.cov(feature_key(lid)) @ P_f.T
-    return Pending(lid, sightings, first_t, point, cov)
+    return Pending(lid, sightings, first_t, point, cov, feature=True)
 
 
 class InverseDepthInitializer(Initializer):
@@ -92,10 +92,6 @@ class InverseDepthInitializer(Initializer):
         super().__init__()
         self.params = params or InverseDepthParams()
         self.features: dict[int, tuple[float, int]] = {}  # id -> (first_t, sightings)
-
-    @property
-    def keeps_features(self) -> bool:
-        return True
 
     def owns(self, source_id: int) -> bool:
         return source_id in self.features
