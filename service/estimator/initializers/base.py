@@ -131,7 +131,7 @@ class Initializer(ABC):
     def pending(self, port: FilterPort) -> list[Pending]:
         """The landmarks still being initialized."""
 
-def owns(self, source_id: int) -> bool:
+    def owns(self, source_id: int) -> bool:
         """True while this initializer tracks ``source_id`` (it is not yet a map landmark)."""
         return False
 
