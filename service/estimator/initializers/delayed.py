@@ -342,6 +342,7 @@ class DelayedInitializer(Initializer):
 
     def _start(self, port, lid, current: Sighting) -> MeasurementStatus:
         if self.params.early != "none":
+            assert self.feature_params is not None
             if port.map_full(extra=len(self.features)):
                 self.counters["map_full"] += 1
                 return _status(current.t, lid, "map_full")
