@@ -153,7 +153,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "early": (_D.early, "", "delayed: none, or inverse-depth: a candidate is also an inverse-depth feature whose bearings update the vehicle at once; the pair still decides when to commit (docs/method.md#inverse-depth-features)"),
         "unpaired": (_D.unpaired, "", "delayed: a candidate decided without an admissible pair is dropped (drop), or becomes an inverse-depth feature from its stored sightings (inverse-depth)"),
         # Inverse depth (Civera): docs/method.md.
-        "rho0": (_I.rho0, "1/m", "inverse-depth (and early features): initial inverse depth of a feature"),
+        "rho0": (_I.rho0, "1/m", "inverse-depth (and the delayed initializers' features, initializer.early/unpaired): initial inverse depth of a feature"),
         "sigma_rho": (_I.sigma_rho, "1/m", "inverse-depth: its standard deviation"),
         "linearity_threshold": (_I.linearity_threshold, "", "inverse-depth: convert to a point once the linearity index is under this"),
         "params": ({}, "", "legacy: overrides of the keys above as one table (they win over them)"),
