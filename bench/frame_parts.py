@@ -34,6 +34,7 @@ PARTS = [
     (filter_mod.EkfSlam, "update", "frame"),
     (filter_mod.EkfSlam, "_save", "rollback point (initializer copy, counters)"),
     (filter_mod.EkfSlam, "bearing_row", "bearing rows"),
+    (filter_mod.EkfSlam, "bearing_rows", "stored bearing rows (batched)"),
     (filter_mod.EkfSlam, "fuse", "fuse"),
     (state_mod.State, "columns", "  P[:, cols]"),
     (state_mod.State, "apply_correction", "  the downdate"),

@@ -34,3 +34,30 @@ def predict(pose, landmark, pan: float, jacobians: bool = True):
 def absolute_ray(psi: float, pan: float, z: float) -> float:
     """The line of sight in the navigation frame: ``theta = psi + pan + z``."""
     return wrap(psi + pan + z)
+
+
+def predict_many(poses, landmarks, pans, jacobians: bool = True):
+    """``predict`` of k bearings at once: ``poses`` (k, 3), ``landmarks`` (k, 2), ``pans`` (k,).
+
+    Returns ``z`` (k,) and, if asked, ``(Z_pose, Z_l)`` as (k, 3) and (k, 2) arrays; every value
+    is bit for bit the one ``predict`` gives (the angles go through ``math.atan2`` one by one:
+    numpy's vectorized arctan2 may round differently).
+    """
+    poses = np.asarray(poses, dtype=float)
+    landmarks = np.asarray(landmarks, dtype=float)
+    dx = landmarks[:, 0] - poses[:, 1]
+    dy = landmarks[:, 1] - poses[:, 2]
+    z = np.array([wrap(math.atan2(b, a) - psi - pan)
+                  for a, b, psi, pan in zip(dx.tolist(), dy.tolist(), poses[:, 0].tolist(), list(pans))])
+    if not jacobians:
+        return z
+    q = dx * dx + dy * dy
+    if np.any(q < 1e-18):
+        raise ValueError("bearing undefined: landmark coincides with the camera")
+    Z_l = np.empty((dx.size, 2))
+    Z_l[:, 0] = -dy / q
+    Z_l[:, 1] = dx / q
+    Z_pose = np.empty((dx.size, 3))
+    Z_pose[:, 0] = -1.0
+    Z_pose[:, 1:] = -Z_l
+    return z, Z_pose, Z_l

@@ -246,6 +246,38 @@ class EkfSlam:
         idx = np.array([*pose_idx, lm_off, lm_off + 1])
         return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
 
+    def bearing_rows(self, source_id, kind, zs, pans, Rs, clone_keys, lm_key) -> list[Row]:
+        """``bearing_row`` of each ``(zs[i], pans[i], Rs[i], clone_keys[i])`` against the one
+        landmark ``lm_key``, built in one set of numpy calls (a stored candidate's sightings
+        against its new landmark); the same rows, bit for bit."""
+        k = len(zs)
+        if k == 0:
+            return []
+        st = self.state
+        x = st.x
+        vehicle_lin = self._prior_xv if self.fej and self._prior_xv is not None else x
+        pose_idx = np.empty((k, 3), dtype=np.intp)
+        pose_lin = np.empty((k, 3))
+        for i, c in enumerate(clone_keys):
+            if c is None:
+                pose_idx[i] = POSE
+                pose_lin[i] = vehicle_lin[list(POSE)]
+            else:
+                o = st.block(c).offset
+                pose_idx[i] = (o, o + 1, o + 2)
+                pose_lin[i] = st.first_estimate(c) if self.fej else x[o : o + 3]
+        lm_off = st.block(lm_key).offset
+        lm = x[lm_off : lm_off + 2]
+        lm_lin = st.first_estimate(lm_key) if self.fej else lm
+        z_hat = bearing.predict_many(x[pose_idx], np.broadcast_to(lm, (k, 2)), pans, jacobians=False)
+        _, Z_pose, Z_l = bearing.predict_many(pose_lin, np.broadcast_to(lm_lin, (k, 2)), pans)
+        idx = np.empty((k, 5), dtype=np.intp)
+        idx[:, :3] = pose_idx
+        idx[:, 3:] = (lm_off, lm_off + 1)
+        H = np.concatenate([Z_pose, Z_l], axis=1)
+        return [Row(source_id, kind, idx[i], H[i], wrap(z - zh), R)
+                for i, (z, zh, R) in enumerate(zip(zs, z_hat.tolist(), Rs))]
+
     def vehicle_linearization_point(self) -> np.ndarray:
         """Where an update model linearizes the vehicle: its prior (the estimate before this
         update's first correction) with FEJ, else the latest estimate. A copy."""

@@ -78,6 +78,9 @@ class InitializerPort:
     def bearing_row(self, source_id, kind: str, z: float, pan: float, R: float, clone_key, lm_key) -> Row:
         return self._filt.bearing_row(source_id, kind, z, pan, R, clone_key, lm_key)
 
+    def bearing_rows(self, source_id, kind: str, zs, pans, Rs, clone_keys, lm_key) -> list[Row]:
+        return self._filt.bearing_rows(source_id, kind, zs, pans, Rs, clone_keys, lm_key)
+
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
         return self._filt.fuse(rows)
 

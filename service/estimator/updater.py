@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg.lapack import dtrtrs
 
 from .state import State, StateError
 
@@ -53,8 +53,10 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     flat_idx = np.concatenate([r.idx for r in rows])
     cols, where = np.unique(flat_idx, return_inverse=True)
     row_of = np.repeat(np.arange(m), [len(r.idx) for r in rows])
-    H = np.zeros((m, cols.size))
-    np.add.at(H, (row_of, where.reshape(-1)), np.concatenate([r.H for r in rows]))
+    # Sums repeated (row, column) entries in order from zero, as np.add.at does, at a fraction
+    # of its call overhead.
+    H = np.bincount(row_of * cols.size + where.reshape(-1), weights=np.concatenate([r.H for r in rows]),
+                    minlength=m * cols.size).reshape(m, cols.size)
     PHt = state.columns(cols) @ H.T  # (n, m)
     S = H @ PHt[cols, :]
     S[np.diag_indices(m)] += [r.R for r in rows]
@@ -65,18 +67,9 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     nis = nu * nu / var
     accept = nis <= gate
     statuses = [
-        MeasurementStatus(
-            t=t,
-            source_id=r.source_id,
-            kind=r.kind,
-            innovation=float(nu[i]),
-            innovation_variance=float(var[i]),
-            nis=float(nis[i]),
-            test_ratio=float(nis[i] / gate),
-            fused=bool(accept[i]),
-            reason="fused" if accept[i] else "gate",
-        )
-        for i, r in enumerate(rows)
+        MeasurementStatus(t, r.source_id, r.kind, nu_i, var_i, nis_i, ratio_i, ok_i, "fused" if ok_i else "gate")
+        for r, nu_i, var_i, nis_i, ratio_i, ok_i in zip(
+            rows, nu.tolist(), var.tolist(), nis.tolist(), (nis / gate).tolist(), accept.tolist())
     ]
     a = np.flatnonzero(accept)
     if a.size == 0:
@@ -87,10 +80,20 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     except np.linalg.LinAlgError:
         raise StateError("innovation covariance is not positive definite") from None
     # K = PHt S^-1 = W L^-1, so K PHt^T = W W^T and K nu = W (L^-1 nu).
-    W = solve_triangular(L, PHt[:, a].T, lower=True, check_finite=False).T  # (n, m_a)
-    dx = W @ solve_triangular(L, nu[a], lower=True, check_finite=False)
+    W = _solve_lower(L, PHt[:, a].T).T  # (n, m_a)
+    dx = W @ _solve_lower(L, nu[a])
     if not (np.all(np.isfinite(W)) and np.all(np.isfinite(dx))):
         raise StateError("non-finite Kalman gain")
     assert W.shape[0] == n
     state.apply_correction(dx, np.ascontiguousarray(W))
     return statuses
+
+
+def _solve_lower(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``L^-1 b`` for the C-ordered lower-triangular ``L``: the LAPACK call
+    ``scipy.linalg.solve_triangular`` makes (the same result), without its validation's overhead,
+    which cost more than the solve for a frame's few rows."""
+    x, info = dtrtrs(L.T, b, lower=0, trans=1)
+    if info != 0:
+        raise StateError("innovation covariance is singular")
+    return x

@@ -95,6 +95,10 @@ class FilterPort(Protocol):
 
     def bearing_row(self, source_id, kind: str, z: float, pan: float, R: float, clone_key, lm_key) -> Row: ...
 
+    def bearing_rows(self, source_id, kind: str, zs, pans, Rs, clone_keys, lm_key) -> list[Row]:
+        """``bearing_row`` of several sightings of one landmark, built at once."""
+        ...
+
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]: ...
 
     def map_landmark(self, source_id: int, key: Hashable, record: "InitRecord") -> None:

@@ -509,11 +509,9 @@ class DelayedInitializer(Initializer):
         port.add_block(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
         point_from_pair = pair.ix.point.copy()
         # The bearings not used by the pair carry information too: fuse them against their clones.
-        rows = [
-            port.bearing_row(lid, "stored", s.z, s.pan, s.sigma**2, s.clone, key)
-            for s in cand.stored
-            if s is not pair.a and s is not pair.b
-        ]
+        rest = [s for s in cand.stored if s is not pair.a and s is not pair.b]
+        rows = port.bearing_rows(lid, "stored", [s.z for s in rest], [s.pan for s in rest],
+                                 [s.sigma**2 for s in rest], [s.clone for s in rest], key)
         statuses = port.fuse(rows)
         self._discard(port, cand)
         self._record(port, lid, key, cand.first_t, cand.seen, pair.ix.parallax, point_from_pair, trigger)
