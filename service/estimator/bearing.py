@@ -36,6 +36,7 @@ def absolute_ray(psi: float, pan: float, z: float) -> float:
     return wrap(psi + pan + z)
 
 
+
 def predict_many(poses, landmarks, pans, jacobians: bool = True):
     """``predict`` of k bearings at once: ``poses`` (k, 3), ``landmarks`` (k, 2), ``pans`` (k,).
 
@@ -47,12 +48,22 @@ def predict_many(poses, landmarks, pans, jacobians: bool = True):
     landmarks = np.asarray(landmarks, dtype=float)
     dx = landmarks[:, 0] - poses[:, 1]
     dy = landmarks[:, 1] - poses[:, 2]
-    z = np.array([wrap(math.atan2(b, a) - psi - pan)
-                  for a, b, psi, pan in zip(dx.tolist(), dy.tolist(), poses[:, 0].tolist(), list(pans))])
+    z = wrap(np.array([math.atan2(b, a) for a, b in zip(dx.tolist(), dy.tolist())]) - poses[:, 0] - pans)
     if not jacobians:
         return z
+    return (z, *_jacobians(dx, dy))
+
+
+def jacobians_many(poses, landmarks):
+    """The Jacobians ``(Z_pose, Z_l)`` of ``predict_many`` alone (the pan does not enter them)."""
+    poses = np.asarray(poses, dtype=float)
+    landmarks = np.asarray(landmarks, dtype=float)
+    return _jacobians(landmarks[:, 0] - poses[:, 1], landmarks[:, 1] - poses[:, 2])
+
+
+def _jacobians(dx: np.ndarray, dy: np.ndarray):
     q = dx * dx + dy * dy
-    if np.any(q < 1e-18):
+    if (q < 1e-18).any():
         raise ValueError("bearing undefined: landmark coincides with the camera")
     Z_l = np.empty((dx.size, 2))
     Z_l[:, 0] = -dy / q
@@ -60,4 +71,4 @@ def predict_many(poses, landmarks, pans, jacobians: bool = True):
     Z_pose = np.empty((dx.size, 3))
     Z_pose[:, 0] = -1.0
     Z_pose[:, 1:] = -Z_l
-    return z, Z_pose, Z_l
+    return Z_pose, Z_l

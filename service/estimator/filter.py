@@ -255,28 +255,22 @@ class EkfSlam:
             return []
         st = self.state
         x = st.x
-        vehicle_lin = self._prior_xv if self.fej and self._prior_xv is not None else x
-        pose_idx = np.empty((k, 3), dtype=np.intp)
-        pose_lin = np.empty((k, 3))
-        for i, c in enumerate(clone_keys):
-            if c is None:
-                pose_idx[i] = POSE
-                pose_lin[i] = vehicle_lin[list(POSE)]
-            else:
-                o = st.block(c).offset
-                pose_idx[i] = (o, o + 1, o + 2)
-                pose_lin[i] = st.first_estimate(c) if self.fej else x[o : o + 3]
+        vehicle_lin = (self._prior_xv if self.fej and self._prior_xv is not None else x)[list(POSE)]
+        offsets = [None if c is None else st.block(c).offset for c in clone_keys]
+        pose_idx = np.array([POSE if o is None else (o, o + 1, o + 2) for o in offsets], dtype=np.intp)
+        pose_lin = np.array([vehicle_lin if c is None else st.first_estimate(c) if self.fej else x[o : o + 3]
+                             for c, o in zip(clone_keys, offsets)])
         lm_off = st.block(lm_key).offset
         lm = x[lm_off : lm_off + 2]
         lm_lin = st.first_estimate(lm_key) if self.fej else lm
-        z_hat = bearing.predict_many(x[pose_idx], np.broadcast_to(lm, (k, 2)), pans, jacobians=False)
-        _, Z_pose, Z_l = bearing.predict_many(pose_lin, np.broadcast_to(lm_lin, (k, 2)), pans)
+        z_hat = bearing.predict_many(x[pose_idx], np.broadcast_to(lm, (k, 2)), np.asarray(pans, dtype=float), False)
+        Z_pose, Z_l = bearing.jacobians_many(pose_lin, np.broadcast_to(lm_lin, (k, 2)))
         idx = np.empty((k, 5), dtype=np.intp)
         idx[:, :3] = pose_idx
         idx[:, 3:] = (lm_off, lm_off + 1)
         H = np.concatenate([Z_pose, Z_l], axis=1)
-        return [Row(source_id, kind, idx[i], H[i], wrap(z - zh), R)
-                for i, (z, zh, R) in enumerate(zip(zs, z_hat.tolist(), Rs))]
+        innovations = wrap(np.asarray(zs, dtype=float) - z_hat).tolist()
+        return [Row(source_id, kind, idx[i], H[i], innovations[i], Rs[i]) for i in range(k)]
 
     def vehicle_linearization_point(self) -> np.ndarray:
         """Where an update model linearizes the vehicle: its prior (the estimate before this

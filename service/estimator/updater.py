@@ -51,18 +51,23 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     m = len(rows)
     # Dense-in-columns H restricted to the union of touched indices.
     flat_idx = np.concatenate([r.idx for r in rows])
-    cols, where = np.unique(flat_idx, return_inverse=True)
+    # The sorted distinct indices and each one's place among them (np.unique's answer, from a
+    # mask over the state: fewer calls for a frame's few rows).
+    touched = np.zeros(n, dtype=np.intp)
+    touched[flat_idx] = 1
+    cols = np.flatnonzero(touched)
+    where = (np.cumsum(touched) - 1)[flat_idx]
     row_of = np.repeat(np.arange(m), [len(r.idx) for r in rows])
     # Sums repeated (row, column) entries in order from zero, as np.add.at does, at a fraction
     # of its call overhead.
-    H = np.bincount(row_of * cols.size + where.reshape(-1), weights=np.concatenate([r.H for r in rows]),
+    H = np.bincount(row_of * cols.size + where, weights=np.concatenate([r.H for r in rows]),
                     minlength=m * cols.size).reshape(m, cols.size)
     PHt = state.columns(cols) @ H.T  # (n, m)
     S = H @ PHt[cols, :]
-    S[np.diag_indices(m)] += [r.R for r in rows]
-    var = np.diag(S).copy()
+    S.flat[:: m + 1] += [r.R for r in rows]
+    var = S.diagonal().copy()
     nu = np.array([r.innovation for r in rows])
-    if not (np.all(np.isfinite(S)) and np.all(var > 0.0) and np.all(np.isfinite(nu))):
+    if not (np.isfinite(S).all() and (var > 0.0).all() and np.isfinite(nu).all()):
         raise StateError("innovation covariance is not finite and positive")
     nis = nu * nu / var
     accept = nis <= gate
@@ -74,15 +79,16 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     a = np.flatnonzero(accept)
     if a.size == 0:
         return statuses
-    S_a = S[np.ix_(a, a)]
+    if a.size < m:  # keep the accepted rows only
+        S, PHt, nu = S[np.ix_(a, a)], PHt[:, a], nu[a]
     try:
-        L = np.linalg.cholesky(S_a)
+        L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         raise StateError("innovation covariance is not positive definite") from None
     # K = PHt S^-1 = W L^-1, so K PHt^T = W W^T and K nu = W (L^-1 nu).
-    W = _solve_lower(L, PHt[:, a].T).T  # (n, m_a)
-    dx = W @ _solve_lower(L, nu[a])
-    if not (np.all(np.isfinite(W)) and np.all(np.isfinite(dx))):
+    W = _solve_lower(L, PHt.T).T  # (n, m_a)
+    dx = W @ _solve_lower(L, nu)
+    if not (np.isfinite(W).all() and np.isfinite(dx).all()):
         raise StateError("non-finite Kalman gain")
     assert W.shape[0] == n
     state.apply_correction(dx, np.ascontiguousarray(W))

@@ -436,16 +436,17 @@ class DelayedInitializer(Initializer):
         cov_relative = G_rel @ P6 @ G_rel.transpose(0, 2, 1) + noise
         var_alpha = P6[:, 0, 0] + P6[:, 3, 3] - 2.0 * P6[:, 0, 3] + va + vb
         sigma_alpha = np.sqrt(np.maximum(var_alpha, 0.0))
-        px, py = X[:, 1] + r1 * c1, X[:, 2] + r1 * s1
+        points = np.stack([X[:, 1] + r1 * c1, X[:, 2] + r1 * s1], axis=1)
+        # Scalars converted once for all pairs (per-element numpy indexing costs more).
+        scalars = zip(ok.tolist(), r1.tolist(), r2.tolist(), wrap(th2 - th1).tolist(), sigma_alpha.tolist())
         out: list[PairEstimate | None] = []
-        for i, (a, b) in enumerate(pairs):
-            if not ok[i]:
+        for i, ((a, b), (ok_i, r1_i, r2_i, parallax, sigma_alpha_i)) in enumerate(zip(pairs, scalars)):
+            if not ok_i:
                 out.append(None)
                 continue
             Gi = G[i]
-            ix = Intersection(np.array([px[i], py[i]]), float(r1[i]), float(r2[i]), wrap(float(th2[i] - th1[i])),
-                              Gi[:, 1:3], Gi[:, 0], Gi[:, 4:6], Gi[:, 3])
-            out.append(PairEstimate(a, b, ix, idx[i], Gi, noise[i], cov[i], cov_relative[i], float(sigma_alpha[i])))
+            ix = Intersection(points[i], r1_i, r2_i, parallax, Gi[:, 1:3], Gi[:, 0], Gi[:, 4:6], Gi[:, 3])
+            out.append(PairEstimate(a, b, ix, idx[i], Gi, noise[i], cov[i], cov_relative[i], sigma_alpha_i))
         return out
 
     def _admissible_stored_pairs(self, port, cand: Candidate) -> list[PairEstimate]:
