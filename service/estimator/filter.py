@@ -256,10 +256,18 @@ class EkfSlam:
         st = self.state
         x = st.x
         vehicle_lin = (self._prior_xv if self.fej and self._prior_xv is not None else x)[list(POSE)]
-        offsets = [None if c is None else st.block(c).offset for c in clone_keys]
-        pose_idx = np.array([POSE if o is None else (o, o + 1, o + 2) for o in offsets], dtype=np.intp)
-        pose_lin = np.array([vehicle_lin if c is None else st.first_estimate(c) if self.fej else x[o : o + 3]
-                             for c, o in zip(clone_keys, offsets)])
+        idx_list: list[tuple[int, int, int]] = []
+        lin_list = []
+        for c in clone_keys:
+            if c is None:
+                idx_list.append(POSE)
+                lin_list.append(vehicle_lin)
+            else:
+                o = st.block(c).offset
+                idx_list.append((o, o + 1, o + 2))
+                lin_list.append(st.first_estimate(c) if self.fej else x[o : o + 3])
+        pose_idx = np.array(idx_list, dtype=np.intp)
+        pose_lin = np.array(lin_list)
         lm_off = st.block(lm_key).offset
         lm = x[lm_off : lm_off + 2]
         lm_lin = st.first_estimate(lm_key) if self.fej else lm

@@ -64,7 +64,7 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
                     minlength=m * cols.size).reshape(m, cols.size)
     PHt = state.columns(cols) @ H.T  # (n, m)
     S = H @ PHt[cols, :]
-    S.flat[:: m + 1] += [r.R for r in rows]
+    S.flat[:: m + 1] += np.array([r.R for r in rows])
     var = S.diagonal().copy()
     nu = np.array([r.innovation for r in rows])
     if not (np.isfinite(S).all() and (var > 0.0).all() and np.isfinite(nu).all()):
