@@ -229,15 +229,7 @@ class EkfSlam:
         None) or from a pose clone. The innovation is at the latest estimate; with FEJ the
         Jacobian is at the first estimates (the prior for the vehicle)."""
         st = self.state
-        if clone_key is None:
-            pose_idx = POSE
-            pose = st.x[list(POSE)]
-            pose_lin = self._prior_xv[list(POSE)] if self.fej and self._prior_xv is not None else pose
-        else:
-            o = st.block(clone_key).offset
-            pose_idx = (o, o + 1, o + 2)
-            pose = st.mean(clone_key)
-            pose_lin = st.first_estimate(clone_key) if self.fej else pose
+        pose_idx, pose, pose_lin = self._bearing_pose(clone_key)
         lm_off = st.block(lm_key).offset
         lm = st.mean(lm_key)
         z_hat = bearing.predict(pose, lm, pan, jacobians=False)
@@ -245,6 +237,27 @@ class EkfSlam:
         _, Z_pose, Z_l = bearing.predict(pose_lin, lm_lin, pan)
         idx = np.array([*pose_idx, lm_off, lm_off + 1])
         return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
+
+    def bearing_at(self, z, pan, clone_key, point):
+        """A bearing from the vehicle (``clone_key`` None) or a clone to ``point``, a landmark
+        not yet in the state that will be appended with ``point`` as its first estimate: the
+        pose's state indices, ``Z_pose`` and ``Z_l`` at the linearization point ``bearing_row``
+        will use for it (with FEJ the pose's first estimate or prior, and ``point``), and the
+        innovation at the latest pose."""
+        pose_idx, pose, pose_lin = self._bearing_pose(clone_key)
+        z_hat = bearing.predict(pose, point, pan, jacobians=False)
+        _, Z_pose, Z_l = bearing.predict(pose_lin, point, pan)
+        return np.array(pose_idx), Z_pose, Z_l, wrap(z - z_hat)
+
+    def _bearing_pose(self, clone_key):
+        """Indices, latest estimate and linearization point of the pose a bearing is seen from."""
+        st = self.state
+        if clone_key is None:
+            pose = st.x[list(POSE)]
+            return POSE, pose, self._prior_xv[list(POSE)] if self.fej and self._prior_xv is not None else pose
+        o = st.block(clone_key).offset
+        pose = st.mean(clone_key)
+        return (o, o + 1, o + 2), pose, st.first_estimate(clone_key) if self.fej else pose
 
     def vehicle_linearization_point(self) -> np.ndarray:
         """Where an update model linearizes the vehicle: its prior (the estimate before this

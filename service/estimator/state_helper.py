@@ -66,14 +66,17 @@ class InitializerPort:
         # last update as its linearization point.
         st.augment(key, st.x[list(POSE)], list(POSE), np.eye(3), first=self._filt.pose_first_estimate())
 
-    def add_block(self, key: Hashable, mean, idx, G_x, noise=None) -> None:
-        self._filt.state.augment(key, mean, idx, G_x, noise)
+    def add_block(self, key: Hashable, mean, idx, G_x, noise=None, first=None) -> None:
+        self._filt.state.augment(key, mean, idx, G_x, noise, first=first)
 
     def remove(self, keys: Sequence[Hashable]) -> None:
         self._filt.state.remove_many(list(keys))
 
     def bearing_row(self, source_id, kind: str, z: float, pan: float, R: float, clone_key, lm_key) -> Row:
         return self._filt.bearing_row(source_id, kind, z, pan, R, clone_key, lm_key)
+
+    def bearing_at(self, z: float, pan: float, clone_key, point):
+        return self._filt.bearing_at(z, pan, clone_key, point)
 
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
         return self._filt.fuse(rows)

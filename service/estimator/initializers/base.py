@@ -82,8 +82,9 @@ class FilterPort(Protocol):
         """Append a copy of the vehicle's current pose (a stochastic clone) as ``key``."""
         ...
 
-    def add_block(self, key: Hashable, mean, idx, G_x, noise=None) -> None:
-        """Append ``key = g(x[idx], w)``, linearized as ``G_x`` plus ``noise``."""
+    def add_block(self, key: Hashable, mean, idx, G_x, noise=None, first=None) -> None:
+        """Append ``key = g(x[idx], w)``, linearized as ``G_x`` plus ``noise``; ``first``: its
+        first estimate (the linearization point of first-estimates Jacobians), if not ``mean``."""
         ...
 
     def remove(self, keys: Sequence[Hashable]) -> None:
@@ -91,6 +92,12 @@ class FilterPort(Protocol):
         ...
 
     def bearing_row(self, source_id, kind: str, z: float, pan: float, R: float, clone_key, lm_key) -> Row: ...
+
+    def bearing_at(self, z: float, pan: float, clone_key, point) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """A bearing to ``point`` (not yet a state, to become a landmark whose first estimate
+        is ``point``) from the vehicle or a clone: pose indices, ``Z_pose``, ``Z_l`` at the
+        point ``bearing_row`` will linearize it at, and the innovation at the latest pose."""
+        ...
 
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]: ...
 

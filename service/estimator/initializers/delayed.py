@@ -25,7 +25,7 @@ import numpy as np
 
 from ..angles import wrap
 from ..triangulation import MIN_ABS_SIN, Intersection
-from ..updater import MeasurementStatus
+from ..updater import MeasurementStatus, Row
 from ..vehicle import POSE
 from .base import InitRecord, Initializer, Pending, require_positive_fields
 
@@ -405,15 +405,11 @@ class DelayedInitializer(Initializer):
             self._discard(port, cand)
             return [_status(port.t, lid, "map_full")]
         key = ("lm", lid)
-        port.add_block(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
         point_from_pair = pair.ix.point.copy()
-        # The bearings not used by the pair carry information too: fuse them against their clones.
-        rows = [
-            port.bearing_row(lid, "stored", s.z, s.pan, s.sigma**2, s.clone, key)
-            for s in cand.stored
-            if s is not pair.a and s is not pair.b
-        ]
-        statuses = port.fuse(rows)
+        statuses = self._commit_rays(port, cand, pair, current, key)
+        if statuses is None:  # no solution of the rays: the pair's Gaussian, as the paper does
+            self.counters["committed_from_pair"] += 1
+            statuses = self._commit_pair(port, cand, pair, key)
         self._discard(port, cand)
         port.map_landmark(
             lid,
@@ -435,6 +431,98 @@ class DelayedInitializer(Initializer):
         if current is not None:
             statuses.append(_status(port.t, lid, "initialized"))
         return statuses
+
+
+    def _commit_pair(self, port, cand, pair: PairEstimate, key) -> list[MeasurementStatus]:
+        """The landmark from the pair's Gaussian (linearized at its intersection); the bearings
+        not used by the pair carry information too: fused against their clones."""
+        port.add_block(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
+        rows = [
+            port.bearing_row(cand.source_id, "stored", s.z, s.pan, s.sigma**2, s.clone, key)
+            for s in cand.stored
+            if s is not pair.a and s is not pair.b
+        ]
+        return port.fuse(rows)
+
+    def _commit_rays(self, port, cand, pair: PairEstimate, current: Sighting | None, key):
+        """The landmark from every stored ray at once, linearized at their maximum-likelihood
+        point instead of the chosen pair's intersection (docs/estimator.md#consistency: the
+        pair is chosen, and committed, for its small predicted covariance, so its point lies
+        too close to the camera, by 11-16% of the range on average where the forced bound
+        commits; its Gaussian and every later Jacobian of the landmark inherited that).
+
+        The rays, whitened and linearized at the point ``L*``, are ``nu = H_l dL + H_p dx + n``.
+        With ``H_l = Q1 R`` (QR), the two rows ``Q1^T`` define the landmark, appended as
+        ``L* + R^-1 (Q1^T nu - Q1^T H_p dx - Q1^T n)``; the other ``n - 2`` rows ``Q2^T``
+        do not involve it and are fused as a pose update. Their noises are independent, so
+        this is the same posterior as the pair plus the other bearings when the model is
+        linear (tested), with every Jacobian at ``L*``. ``None`` if the rays have no solution in
+        front of the cameras within the range bounds."""
+        sights = cand.stored + ([current] if current is not None else [])
+        point = self._ray_solution(port, sights, pair.ix.point)
+        if point is None:
+            return None
+        n = len(sights)
+        lin = [port.bearing_at(s.z, s.pan, s.clone, point) for s in sights]
+        w = np.array([1.0 / s.sigma for s in sights])
+        idx = np.concatenate([li[0] for li in lin])
+        H_l = np.array([li[2] for li in lin]) * w[:, None]
+        H_p = np.zeros((n, 3 * n))
+        for i, li in enumerate(lin):
+            H_p[i, 3 * i : 3 * i + 3] = li[1] * w[i]
+        nu = np.array([li[3] for li in lin]) * w
+        Q, R = np.linalg.qr(H_l, mode="complete")
+        R_inv = np.linalg.inv(R[:2])
+        Q1, Q2 = Q[:, :2], Q[:, 2:]
+        port.add_block(key, point + R_inv @ (Q1.T @ nu), idx, -R_inv @ (Q1.T @ H_p), R_inv @ R_inv.T, first=point)
+        H_null, nu_null = Q2.T @ H_p, Q2.T @ nu
+        return port.fuse([Row(cand.source_id, "stored", idx, H_null[i], float(nu_null[i]), 1.0) for i in range(n - 2)])
+
+    def _ray_solution(self, port, sights: list[Sighting], start) -> np.ndarray | None:
+        """Gauss-Newton point of the rays from the poses' latest estimates (the least-squares
+        intersection), started at ``start``; ``None`` unless it lies in front of every camera
+        within ``[r_min, r_max]``."""
+        poses = np.array([port.x[list(self._pose_idx(port, s))] for s in sights])
+        rays = poses[:, 0] + np.array([s.pan + s.z for s in sights])
+        w2 = np.array([1.0 / s.sigma**2 for s in sights])
+
+        def residuals(L):
+            d = L - poses[:, 1:3]
+            return _wrap_all(rays - np.arctan2(d[:, 1], d[:, 0])), d
+
+        L = np.array(start, dtype=float)
+        r, d = residuals(L)
+        cost = float(w2 @ r**2)
+        for _ in range(RAY_ITERATIONS):
+            q = np.einsum("ij,ij->i", d, d)
+            Z_l = np.stack([-d[:, 1], d[:, 0]], axis=1) / q[:, None]  # d bearing / d L
+            A = (Z_l * w2[:, None]).T @ Z_l
+            step = np.linalg.solve(A, (Z_l * w2[:, None]).T @ r)
+            for _ in range(6):  # halve a step that does not lower the cost
+                r_new, d_new = residuals(L + step)
+                cost_new = float(w2 @ r_new**2)
+                if cost_new <= cost:
+                    break
+                step = 0.5 * step
+            else:
+                break
+            L, r, d, cost = L + step, r_new, d_new, cost_new
+            if float(np.hypot(*step)) < 1e-6 * float(np.min(np.sqrt(q))):
+                break
+        dist = np.hypot(d[:, 0], d[:, 1])
+        p = self.params
+        if not (np.all(np.isfinite(L)) and np.all(np.abs(r) < math.pi / 2)
+                and np.all(dist >= p.r_min) and np.all(dist <= p.r_max)):
+            return None
+        return L
+
+
+#: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
+RAY_ITERATIONS = 10
+
+
+def _wrap_all(a: np.ndarray) -> np.ndarray:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _index(stored: list[Sighting], s: Sighting) -> int:
