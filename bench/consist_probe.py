@@ -71,6 +71,9 @@ class Traced(ConstrainedInitializer):
         pb_true = tb[3:5]
         r_true = float(np.hypot(*(self.ctx.truth[lid] - pb_true)))
         rec["range_err_pair"] = (float(np.hypot(*(pair.ix.point - port.x[pair.idx[4:6]]))) - r_true) / r_true
+        other = self._pair(port, cand.stored[0], current if current is not None else cand.stored[-1])
+        rec["range_err_span"] = math.nan if other is None else (
+            (float(np.hypot(*(other.ix.point - port.x[other.idx[4:6]]))) - r_true) / r_true)
         gn = multiray(port, cand, current)
         rec["range_err_gn"] = (float(np.hypot(*(gn - port.x[pair.idx[4:6]]))) - r_true) / r_true
         rec["err_gn"] = float(np.hypot(*(gn - self.ctx.truth[lid])))
@@ -200,6 +203,7 @@ def summary(name, results, runs):
           f"mean landmark NEES: pair {np.mean(arr('nees_pair')):5.2f} (relative {np.mean(arr('nees_pair_rel')):5.2f}, pose at commit {np.mean(arr('nees_pose_at')):5.2f}) post {np.mean(arr('nees_post')):5.2f} "
           f"final {np.nanmean(arr('nees_final')):5.2f} (median {np.nanmedian(arr('nees_final')):4.2f})")
     print(f"    range error / range, mean (median): pair {np.mean(arr('range_err_pair')):+.3f} ({np.median(arr('range_err_pair')):+.3f}), "
+          f"the first and last sightings' pair {np.nanmean(arr('range_err_span')):+.3f} ({np.nanmedian(arr('range_err_span')):+.3f}), "
           f"Gauss-Newton on all stored rays {np.mean(arr('range_err_gn')):+.3f} ({np.median(arr('range_err_gn')):+.3f}); "
           f"point error (m) pair {np.mean(arr('err_pair')):.2f}, after fusion {np.mean(arr('err_post')):.2f}, GN {np.mean(arr('err_gn')):.2f}")
     edges = np.arange(0.0, results[0]["t"][n - 1] + 20.0, 20.0)
@@ -238,6 +242,7 @@ def main() -> None:
     p.add_argument("--variant", action="append", default=[])
     p.add_argument("--detail", action="store_true", help="NEES by pair geometry, per variant")
     p.add_argument("--outliers", action="store_true", help="list every outlier's commit")
+    p.add_argument("--json", help="write per-run figures here (bench/consist_compare.py --probe reads them)")
     args = p.parse_args()
     variants = args.variant or ["default"]
     res = {v: [] for v in variants}
@@ -245,6 +250,13 @@ def main() -> None:
         run = simulate(args.scenario, seed)
         for v in variants:
             res[v].append(run_variant(run, v))
+    if args.json:
+        import json
+        per_run = {v: [dict(seed=args.seed0 + i, pos_rmse=r["pos_rmse"], anees=float(np.mean(r["nees_pose"])),
+                            outliers=sum(x["nees_final"] > OUTLIER_NEES for x in r["inits"]), landmarks=len(r["inits"]))
+                       for i, r in enumerate(rs)] for v, rs in res.items()}
+        with open(args.json, "w") as f:
+            json.dump({"scenario": args.scenario, "runs": per_run}, f)
     lo, hi = anees_band(args.runs, 3)
     print(f"{args.scenario}, {args.runs} runs from seed {args.seed0}; pose ANEES band [{lo:.2f}, {hi:.2f}]; "
           f"landmark NEES expected 2 (outlier above {OUTLIER_NEES:.2f})")

@@ -432,7 +432,6 @@ class DelayedInitializer(Initializer):
             statuses.append(_status(port.t, lid, "initialized"))
         return statuses
 
-
     def _commit_pair(self, port, cand, pair: PairEstimate, key) -> list[MeasurementStatus]:
         """The landmark from the pair's Gaussian (linearized at its intersection); the bearings
         not used by the pair carry information too: fused against their clones."""
@@ -445,11 +444,12 @@ class DelayedInitializer(Initializer):
         return port.fuse(rows)
 
     def _commit_rays(self, port, cand, pair: PairEstimate, current: Sighting | None, key):
-        """The landmark from every stored ray at once, linearized at their maximum-likelihood
-        point instead of the chosen pair's intersection (docs/estimator.md#consistency: the
-        pair is chosen, and committed, for its small predicted covariance, so its point lies
-        too close to the camera, by 11-16% of the range on average where the forced bound
-        commits; its Gaussian and every later Jacobian of the landmark inherited that).
+        """The landmark from every stored ray at once, linearized at their least-squares point
+        instead of the chosen pair's intersection. The pair is chosen, and committed, for its
+        small predicted covariance, so its point lies too close to the camera (by 9-16% of the
+        range on average, where the forced bound commits); its Gaussian and, with FEJ, every
+        later Jacobian of the landmark inherited that (docs/estimator.md, "Consistency of the
+        default filter").
 
         The rays, whitened and linearized at the point ``L*``, are ``nu = H_l dL + H_p dx + n``.
         With ``H_l = Q1 R`` (QR), the two rows ``Q1^T`` define the landmark, appended as
@@ -488,7 +488,7 @@ class DelayedInitializer(Initializer):
 
         def residuals(L):
             d = L - poses[:, 1:3]
-            return _wrap_all(rays - np.arctan2(d[:, 1], d[:, 0])), d
+            return wrap(rays - np.arctan2(d[:, 1], d[:, 0])), d
 
         L = np.array(start, dtype=float)
         r, d = residuals(L)
@@ -497,7 +497,10 @@ class DelayedInitializer(Initializer):
             q = np.einsum("ij,ij->i", d, d)
             Z_l = np.stack([-d[:, 1], d[:, 0]], axis=1) / q[:, None]  # d bearing / d L
             A = (Z_l * w2[:, None]).T @ Z_l
-            step = np.linalg.solve(A, (Z_l * w2[:, None]).T @ r)
+            try:
+                step = np.linalg.solve(A, (Z_l * w2[:, None]).T @ r)
+            except np.linalg.LinAlgError:  # parallel rays: no point
+                return None
             for _ in range(6):  # halve a step that does not lower the cost
                 r_new, d_new = residuals(L + step)
                 cost_new = float(w2 @ r_new**2)
@@ -519,10 +522,6 @@ class DelayedInitializer(Initializer):
 
 #: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
 RAY_ITERATIONS = 10
-
-
-def _wrap_all(a: np.ndarray) -> np.ndarray:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def _index(stored: list[Sighting], s: Sighting) -> int:
