@@ -1,19 +1,29 @@
 """The EKF state: preallocated mean and covariance with named blocks.
 
 Layout: the vehicle ``[psi, vx, vy, x, y]`` at indices 0-4, then blocks appended in order:
-Cartesian landmarks (2), pose clones ``[psi, x, y]`` (3), inverse-depth features (4). Storage is
-allocated once for ``max_dim`` states; the live part is the leading ``n x n`` view.
+Cartesian landmarks (2), pose clones ``[psi, x, y]`` (3), inverse-depth features (4). The
+covariance lives in address space reserved once for ``max_dim`` states, as a ``cap x cap``
+matrix with ``cap`` a little above ``n`` (the live part is its leading ``n x n`` view): rows
+nearly contiguous, so the resident memory is the live block's and full passes run at the speed
+of a tight array. ``cap`` follows ``n`` (a re-layout, O(n^2), every few dozen states).
 
 Prediction changes only the vehicle block and the vehicle-to-map cross block. The cross block
 is not touched per IMU sample: the product ``Phi`` of the vehicle transition matrices is
 accumulated and applied once, when anything next reads the covariance (exact, because the map
 is static and process noise enters only the vehicle block).
 
+The storage holds the covariance as its lower triangle plus the vehicle rows: element (i, j) is
+at ``[i, j]`` if ``i < N_VEHICLE`` or ``i >= j``, else at ``[j, i]``; the map's upper triangle is
+never read (stale). A correction writes half the matrix, and the upper pages of a row are not
+made resident. The vehicle rows are kept whole because the vehicle block itself may be
+asymmetric by rounding (``F P F^T`` after a prediction), as the arithmetic always had it; the
+rest is exactly symmetric. Readers get symmetric values: ``P`` (a full copy), ``columns``,
+``sub_cov``, ``cov``.
+
 Transactions (``begin``/``commit``/``rollback``) make an update all-or-nothing without copying the
 covariance: the first O(n^2) rewrite inside a transaction (a correction, a removal) writes its
 result into a second buffer, so the one it read stays intact as the rollback point; smaller
-in-place changes (the vehicle rows, appended blocks) are journalled. A correction touches each
-element once: the lower triangle in row blocks, mirrored to the upper one (exactly symmetric).
+in-place changes (the vehicle rows, appended blocks) are journalled.
 """
 from __future__ import annotations
 
@@ -30,39 +40,100 @@ class StateError(RuntimeError):
     """A request the state cannot honour (full, unknown block, unhealthy covariance)."""
 
 
-def reserved_zeros(rows: int, cols: int) -> np.ndarray:
-    """Zeroed storage whose memory becomes resident only where it is written. numpy asks for
-    transparent huge pages on large arrays: the live block's rows, strided by the reserved
-    size, would then touch every 2 MB page of the buffer (the whole reservation resident at a
-    tenth of the map). Anonymous memory without huge pages keeps it to the live block."""
+def reserved_zeros(size: int) -> np.ndarray:
+    """``size`` zeroed doubles whose memory becomes resident only where written (anonymous
+    memory, no file): the covariance's storage for ``max_dim`` states costs only what the live
+    block uses. Without transparent huge pages: a 2 MB page would make resident what a few
+    rows touch."""
     try:
-        import mmap  # anonymous memory, no file
+        import mmap
 
-        mm = mmap.mmap(-1, max(8 * rows * cols, 8), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+        mm = mmap.mmap(-1, max(8 * size, 8), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
         if hasattr(mmap, "MADV_NOHUGEPAGE"):
             mm.madvise(mmap.MADV_NOHUGEPAGE)
-        return np.frombuffer(mm, dtype=float, count=rows * cols).reshape(rows, cols)
+        return np.frombuffer(mm, dtype=float, count=size)
     except (ImportError, OSError, ValueError, AttributeError):
-        return np.zeros((rows, cols))
+        return np.zeros(size)
 
 
-#: Rows per block of the symmetric update: a block's strip of P and of W stay in cache.
+def release_beyond(flat: np.ndarray, used: int) -> None:
+    """Give back to the system the pages of ``flat`` past its first ``used`` doubles (they read
+    as zeros afterwards); nothing if the storage is not anonymous memory."""
+    import mmap
+
+    mm = flat.base.obj if isinstance(flat.base, memoryview) else flat.base
+    if not isinstance(mm, mmap.mmap) or not hasattr(mmap, "MADV_DONTNEED"):
+        return
+    start = -(-8 * used // mmap.PAGESIZE) * mmap.PAGESIZE
+    if start < len(mm):
+        mm.madvise(mmap.MADV_DONTNEED, start, len(mm) - start)
+
+
+def capacity(n: int, max_dim: int) -> int:
+    """The covariance's row stride for ``n`` states: room to grow by a few dozen states (or 3%)
+    before a re-layout, a resident overhead of as much."""
+    return min(max_dim, n + max(64, n // 32))
+
+
+#: Rows per block of the downdate: a block's strip of P and of W stay in cache.
 UPDATE_BLOCK = 128
 
 
-def symmetric_downdate(src: np.ndarray, W: np.ndarray, dst: np.ndarray) -> None:
-    """``dst = src - W W^T`` for a symmetric ``src`` (``dst`` may be ``src``): the lower triangle
-    by row blocks (a strip by gemm, the diagonal block by numpy's syrk, which is symmetric), then
-    each strip is mirrored into the upper triangle. Every element is read and written once, and
-    the result is exactly symmetric."""
+def lower_downdate(src: np.ndarray, W: np.ndarray, dst: np.ndarray) -> None:
+    """The lower triangle of ``dst = src - W W^T`` from that of ``src`` (``dst`` may be
+    ``src``), by row blocks: a strip by gemm, the diagonal block whole by numpy's syrk (which is
+    symmetric). Each element of the triangle is read and written once; the upper triangle
+    outside the diagonal blocks is not touched."""
     n = src.shape[0]
     for r0 in range(0, n, UPDATE_BLOCK):
         r1 = min(n, r0 + UPDATE_BLOCK)
         Wb = W[r0:r1]
         if r0:
             np.subtract(src[r0:r1, :r0], Wb @ W[:r0].T, out=dst[r0:r1, :r0])
-            dst[:r0, r0:r1] = dst[r0:r1, :r0].T
         np.subtract(src[r0:r1, r0:r1], Wb @ Wb.T, out=dst[r0:r1, r0:r1])
+
+
+#: Rows per block of a packed lower triangle: its diagonal blocks (kept whole) cost 16 rows' worth.
+PACK_BLOCK = 32
+
+
+def lower_blocks(n: int):
+    """The row blocks of the lower triangle: ``(r0, r1)``; block ``r0:r1`` holds rows
+    ``r0:r1`` up to column ``r1`` (its diagonal block whole)."""
+    return [(r0, min(n, r0 + PACK_BLOCK)) for r0 in range(0, n, PACK_BLOCK)]
+
+
+def packed_lower_size(n: int) -> int:
+    return sum((r1 - r0) * r1 for r0, r1 in lower_blocks(n))
+
+
+def pack_lower(P: np.ndarray, out: np.ndarray) -> None:
+    """The lower triangle of ``P`` (n x n) by row blocks into ``out`` (``packed_lower_size``)."""
+    o = 0
+    for r0, r1 in lower_blocks(P.shape[0]):
+        k = (r1 - r0) * r1
+        out[o : o + k].reshape(r1 - r0, r1)[...] = P[r0:r1, :r1]
+        o += k
+
+
+def unpack_lower(packed: np.ndarray, P: np.ndarray) -> None:
+    """The lower triangle of ``P`` (n x n) from its packed form."""
+    o = 0
+    for r0, r1 in lower_blocks(P.shape[0]):
+        k = (r1 - r0) * r1
+        P[r0:r1, :r1] = packed[o : o + k].reshape(r1 - r0, r1)
+        o += k
+
+
+def fill_upper(P: np.ndarray, vehicle_rows: np.ndarray) -> None:
+    """A full covariance from the state's storage form in ``P`` (n x n): the lower triangle
+    mirrored into the upper one, then the vehicle rows as they are."""
+    for r0, r1 in lower_blocks(P.shape[0]):
+        d = P[r0:r1, r0:r1]
+        iu = np.triu_indices(r1 - r0, 1)
+        d[iu] = d.T[iu]
+        P[:r0, r0:r1] = P[r0:r1, :r0].T
+    P[:N_VEHICLE] = vehicle_rows
 
 
 @dataclass(slots=True)
@@ -72,7 +143,7 @@ class _Transaction:
     blocks: dict
     first: dict
     phi: np.ndarray | None
-    base: np.ndarray  # the covariance buffer at begin(): left intact until commit
+    base: tuple  # the covariance storage and its stride at begin(): left intact until commit
     moved: bool = False  # the live covariance has moved to the other buffer
     vehicle: tuple | None = field(default=None)  # journalled vehicle rows and columns of base
 
@@ -97,8 +168,9 @@ class State:
             raise ValueError(f"max_dim must be at least {N_VEHICLE}")
         self.max_dim = int(max_dim)
         self._x = np.zeros(self.max_dim)
-        self._P = reserved_zeros(self.max_dim, self.max_dim)
-        self._spare: np.ndarray | None = None  # the second buffer (allocated on first use)
+        # The covariance: _P, a (cap x cap) view of the storage _flat (reserved for max_dim).
+        self._use(reserved_zeros(self.max_dim * self.max_dim), capacity(N_VEHICLE, self.max_dim))
+        self._spare: np.ndarray | None = None  # the second storage (allocated on first use)
         self._txn: _Transaction | None = None
         self._x[:N_VEHICLE] = x0
         self._P[:N_VEHICLE, :N_VEHICLE] = P0
@@ -114,9 +186,45 @@ class State:
 
     @property
     def P(self) -> np.ndarray:
-        """The live covariance (a view); pending prediction is applied first."""
+        """The covariance, a full symmetric copy (O(n^2): for tests and tools, not per frame);
+        pending prediction is applied first."""
         self.flush()
-        return self._P[: self.n, : self.n]
+        return self.covariance()
+
+    def covariance(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The covariance as it stands (no pending prediction applied), written into ``out``
+        (n x n) or a new array."""
+        n = self.n
+        out = np.empty((n, n)) if out is None else out
+        for r0, r1 in lower_blocks(n):
+            out[r0:r1, :r1] = self._P[r0:r1, :r1]
+        fill_upper(out, self._P[:N_VEHICLE, :n])
+        return out
+
+    def columns(self, cols) -> np.ndarray:
+        """``P[:, cols]`` (n x k, a copy); pending prediction is applied first."""
+        self.flush()
+        n = self.n
+        cols = np.asarray(cols, dtype=np.intp)
+        out = self._P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
+        for k, c in enumerate(cols.tolist()):
+            if c > N_VEHICLE:
+                out[N_VEHICLE:c, k] = self._P[c, N_VEHICLE:c]
+        return out
+
+    def _rows(self, idx: np.ndarray) -> np.ndarray:
+        """``P[idx, :]`` (k x n, a copy) of the stored triangle, as it stands."""
+        n = self.n
+        out = self._P[idx, :n]
+        for k, i in enumerate(idx.tolist()):
+            if i >= N_VEHICLE:
+                out[k, i + 1 : n] = self._P[i + 1 : n, i]
+        return out
+
+    def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """Covariance elements at index arrays ``I``, ``J`` (broadcast), from the storage."""
+        row = np.where(I < N_VEHICLE, I, np.maximum(I, J))
+        return self._P[row, I + J - row]
 
     @property
     def P_vehicle(self) -> np.ndarray:
@@ -145,10 +253,24 @@ class State:
         return self._first[key]
 
     def cov(self, key: Hashable) -> np.ndarray:
-        """A non-vehicle block's own covariance (a view). Prediction does not touch it, so
+        """A non-vehicle block's own covariance (a copy). Prediction does not touch it, so
         reading it applies nothing: reads never change the filter's arithmetic."""
         b = self.block(key)
-        return self._P[b.offset : b.offset + b.size, b.offset : b.offset + b.size]
+        o, k = b.offset, b.size
+        c = self._P[o : o + k, o : o + k].copy()
+        for i in range(k - 1):  # a few elements: cheaper than any vectorized mirror
+            c[i, i + 1 :] = c[i + 1 :, i]
+        return c
+
+    def means_covs(self, keys) -> tuple[np.ndarray, np.ndarray]:
+        """The means (k, s) and own covariances (k, s, s) of the non-vehicle blocks ``keys``,
+        all of one size s, as copies: ``mean`` and ``cov`` of each, at once."""
+        blocks = [self.block(k) for k in keys]
+        size = blocks[0].size if blocks else 0
+        if any(b.size != size for b in blocks):
+            raise StateError("means_covs: blocks of different sizes")
+        idx = np.array([b.offset for b in blocks], dtype=np.intp).reshape(-1, 1) + np.arange(size)
+        return self._x[idx], self._symmetric_at(idx[:, :, None], idx[:, None, :])
 
     def sub_cov(self, idx) -> np.ndarray:
         """The joint covariance of the states ``idx`` (a copy); applies pending prediction only
@@ -156,14 +278,14 @@ class State:
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._P[np.ix_(idx, idx)]
+        return self._symmetric_at(idx[:, None], idx[None, :])
 
     def sub_covs(self, idx) -> np.ndarray:
         """``sub_cov`` of each row of ``idx`` (k, m), as one (k, m, m) array of copies."""
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._P[idx[:, :, None], idx[:, None, :]]
+        return self._symmetric_at(idx[:, :, None], idx[:, None, :])
 
     # --- prediction --------------------------------------------------------------------------
     def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:
@@ -201,16 +323,17 @@ class State:
             raise StateError(f"state full: {self.n} + {size} > max_dim {self.max_dim}")
         if not np.all(np.isfinite(mean)) or not np.all(np.isfinite(G_x)):
             raise StateError(f"block {key!r}: non-finite mean or Jacobian")
-        P = self.P
+        self._reserve(self.n + size)
+        self.flush()
         n = self.n
         idx = np.asarray(idx, dtype=np.intp)
-        cross = G_x @ P[idx, :]  # (size, n)
+        cross = G_x @ self._rows(idx)  # (size, n)
         new = cross[:, idx] @ G_x.T
         if noise_cov is not None:
             new = new + noise_cov
         o = n
         self._P[o : o + size, :n] = cross
-        self._P[:n, o : o + size] = cross.T
+        self._P[:N_VEHICLE, o : o + size] = cross[:, :N_VEHICLE].T
         self._P[o : o + size, o : o + size] = 0.5 * (new + new.T)
         self._x[o : o + size] = mean
         self.n = n + size
@@ -239,33 +362,26 @@ class State:
         if start < n:
             keep.append((start, n))
         m = sum(e - s for s, e in keep)
-        src, dst = self._rewrite_buffers()
+        cap = self._cap if self._cap - m <= 2 * (capacity(m, self.max_dim) - m) else capacity(m, self.max_dim)
+        src, dst = self._rewrite_buffers(cap)
         x = self._x
         d = 0
         for s, e in keep:
             if d != s:
                 x[d : d + e - s] = x[s:e]
             d += e - s
-        if src is dst:
-            # In place: rows up, then columns left; numpy copes with overlapping slices.
-            d = 0
-            for s, e in keep:
-                if d != s:
-                    dst[d : d + e - s, :n] = src[s:e, :n]
-                d += e - s
-            d = 0
-            for s, e in keep:
-                if d != s:
-                    dst[:m, d : d + e - s] = dst[:m, s:e]
-                d += e - s
-        else:
-            di = 0
-            for si, ei in keep:
-                dj = 0
-                for sj, ej in keep:
-                    dst[di : di + ei - si, dj : dj + ej - sj] = src[si:ei, sj:ej]
-                    dj += ej - sj
-                di += ei - si
+        kept = np.concatenate([np.arange(s, e) for s, e in keep])
+        # Row blocks of the stored triangle gathered in order: a new row is never below its old
+        # one, and each block's source is copied out before it is written, so this holds in
+        # place too, where the rows before the first removed block stay as they are.
+        first = gone[0][1].offset if src is dst else 0
+        for r0 in range(first, m, PACK_BLOCK):
+            r1 = min(m, r0 + PACK_BLOCK)
+            dst[r0:r1, :r1] = src[np.ix_(kept[r0:r1], kept[:r1])]
+        dst[:N_VEHICLE, :m] = src[:N_VEHICLE, kept]
+        if src is dst and cap != self._cap:
+            self.n = m
+            self._relayout(cap)
         self.n = m
         removed = {k for k, _ in gone}
         for k in removed:
@@ -281,11 +397,12 @@ class State:
 
     def apply_correction(self, dx: np.ndarray, W: np.ndarray) -> None:
         """``x += dx``; ``P -= W W^T`` (the rank-m EKF covariance change, ``W = P H^T L^-T`` with
-        ``L L^T = S``), exactly symmetric."""
+        ``L L^T = S``): its lower triangle, and the vehicle rows from their columns."""
         n = self.n
         self.flush()
         src, dst = self._rewrite_buffers()
-        symmetric_downdate(src[:n, :n], W, dst[:n, :n])
+        lower_downdate(src[:n, :n], W, dst[:n, :n])
+        dst[:N_VEHICLE, N_VEHICLE:n] = dst[N_VEHICLE:n, :N_VEHICLE].T
         self._x[:n] += dx
 
     # --- transactions ------------------------------------------------------------------------
@@ -295,19 +412,20 @@ class State:
             raise StateError("a transaction is already open")
         n = self.n
         self._txn = _Transaction(n, self._x[:n].copy(), dict(self._blocks), dict(self._first),
-                                 None if self._phi is None else self._phi.copy(), self._P)
+                                 None if self._phi is None else self._phi.copy(), (self._flat, self._cap))
 
     def commit(self) -> None:
         txn, self._txn = self._txn, None
         if txn is not None and txn.moved:
-            self._spare = txn.base  # the next transaction's second buffer
+            self._spare = txn.base[0]  # the next transaction's second storage
 
     def rollback(self) -> None:
         txn, self._txn = self._txn, None
         if txn is None:
             raise StateError("no transaction to roll back")
         if txn.moved:
-            self._spare, self._P = self._P, txn.base
+            self._spare = self._flat
+            self._use(*txn.base)
         if txn.vehicle is not None:
             rows, cols = txn.vehicle
             self._P[:N_VEHICLE, : txn.n] = rows
@@ -324,34 +442,76 @@ class State:
         if txn is not None and not txn.moved and txn.vehicle is None:
             txn.vehicle = (self._P[:N_VEHICLE, : txn.n].copy(), self._P[: txn.n, :N_VEHICLE].copy())
 
-    def _rewrite_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+    def _rewrite_buffers(self, cap: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(source, destination) of an O(n^2) rewrite of the live covariance: in place, except
-        for the first one inside a transaction, which writes to the other buffer."""
+        for the first one inside a transaction, which writes to the other storage (with row
+        stride ``cap``, default the current one; in place the stride is left to the caller)."""
         txn = self._txn
         if txn is None or txn.moved:
             return self._P, self._P
         if self._spare is None:
-            self._spare = reserved_zeros(*self._P.shape)
-        src, self._P, self._spare = self._P, self._spare, None
+            self._spare = reserved_zeros(self.max_dim * self.max_dim)
+        src = self._P
+        self._use(self._spare, self._cap if cap is None else cap)
+        self._spare = None
         txn.moved = True
-        # The vehicle rows may have been journalled and changed in place in the old buffer:
+        # The vehicle rows may have been journalled and changed in place in the old storage:
         # that is the source, and its journal restores it on a rollback.
         return src, self._P
 
+    def _use(self, flat: np.ndarray, cap: int) -> None:
+        self._flat, self._cap = flat, cap
+        self._P = flat[: cap * cap].reshape(cap, cap)
+
+    def _reserve(self, m: int, keep: bool = True) -> None:
+        """Room for ``m`` states in the covariance's row stride; ``keep``: move the live block
+        if the stride changes (else its content is about to be overwritten)."""
+        if m <= self._cap:
+            return
+        cap = capacity(m, self.max_dim)
+        if keep:
+            self._relayout(cap)
+        else:
+            self._use(self._flat, cap)
+
+    def _relayout(self, cap: int) -> None:
+        """The live block at row stride ``cap``: in place, or into the other storage if the
+        current one is a transaction's rollback point."""
+        n, old, flat = self.n, self._cap, self._flat
+        txn = self._txn
+        if txn is not None and not txn.moved:
+            src, dst = self._rewrite_buffers(cap)
+            for r0, r1 in lower_blocks(n):
+                dst[r0:r1, :r1] = src[r0:r1, :r1]
+            dst[:N_VEHICLE, :n] = src[:N_VEHICLE, :n]
+            return
+        # Rows (their stored part) move towards their new place from the side that cannot
+        # overwrite a row not yet moved; numpy copes with a row that overlaps its old place.
+        for i in (range(n - 1, -1, -1) if cap > old else range(n)):
+            k = n if i < N_VEHICLE else i + 1
+            flat[i * cap : i * cap + k] = flat[i * old : i * old + k]
+        self._use(flat, cap)
+        if cap < old:
+            release_beyond(flat, n * cap)
+
     def snapshot(self, reuse: "StateSnapshot | None" = None) -> "StateSnapshot":
-        """A copy of the live state (a known-good point to ``restore``, whatever happens since).
+        """A copy of the live state (a known-good point to ``restore``, whatever happens since),
+        the covariance as it is stored (its lower triangle and the vehicle rows): half a copy.
         ``reuse``: an older snapshot whose storage is overwritten (it is invalid afterwards), so
         that a periodic copy never holds two copies of P while it is replaced."""
         n = self.n
+        size = packed_lower_size(n)
         buf = None if reuse is None else reuse.buffer
-        if buf is None or buf.size < n * n:
-            buf = np.empty((n + 64) ** 2)  # room for the map to grow between copies
-        P = buf[: n * n].reshape(n, n)
-        np.copyto(P, self._P[:n, :n])
+        if buf is None or buf.size < size:
+            # Room for the map to grow between copies; anonymous memory of its own, returned
+            # to the system when it is replaced (a heap block would stay resident).
+            buf = reserved_zeros(packed_lower_size(n + 64))
+        pack_lower(self._P[:n, :n], buf)
         return StateSnapshot(
             n,
             self._x[:n].copy(),
-            P,
+            buf[:size],
+            self._P[:N_VEHICLE, :n].copy(),
             dict(self._blocks),  # blocks are replaced, never changed in place
             dict(self._first),  # first estimates are replaced, never changed in place
             None if self._phi is None else self._phi.copy(),
@@ -362,12 +522,34 @@ class State:
         if self._txn is not None:
             raise StateError("cannot restore a snapshot inside a transaction")
         n = snap.n
+        self._reserve(n, keep=False)
         self._x[:n] = snap.x
-        self._P[:n, :n] = snap.P
+        unpack_lower(snap.lower, self._P[:n, :n])
+        self._P[:N_VEHICLE, :n] = snap.vehicle_rows
         self.n = n
         self._blocks = dict(snap.blocks)
         self._first = dict(snap.first)
         self._phi = None if snap.phi is None else snap.phi.copy()
+
+    def load(self, x, P, blocks: dict, first: dict, phi) -> None:
+        """Replace the whole state (a checkpoint's, checked by the caller: a symmetric ``P``
+        whose blocks tile ``x``): its lower triangle and its vehicle rows (see the module's
+        docstring)."""
+        if self._txn is not None:
+            raise StateError("cannot load a state inside a transaction")
+        n = len(x)
+        if n > self.max_dim:
+            raise StateError(f"state of {n} exceeds max_dim {self.max_dim}")
+        self._reserve(n, keep=False)
+        self._x[:n] = x
+        live = self._P[:n, :n]
+        for r0, r1 in lower_blocks(n):
+            live[r0:r1, :r1] = P[r0:r1, :r1]
+        live[:N_VEHICLE] = P[:N_VEHICLE]
+        self.n = n
+        self._blocks = dict(blocks)
+        self._first = dict(first)
+        self._phi = None if phi is None else np.array(phi, dtype=float)
 
     # --- health ------------------------------------------------------------------------------
     def check_health(self) -> None:
@@ -390,7 +572,7 @@ class State:
             raise StateError("non-finite vehicle cross-covariance")
         offs = np.array([b.offset for b in self._blocks.values() if b.size == 2], dtype=np.intp)
         if offs.size:
-            det = d[offs] * d[offs + 1] - P[offs, offs + 1] * P[offs + 1, offs]
+            det = d[offs] * d[offs + 1] - P[offs + 1, offs] * P[offs + 1, offs]
             if np.any(~(det > 0.0)):
                 raise StateError("a landmark covariance is not positive definite")
 
@@ -414,8 +596,38 @@ class State:
 class StateSnapshot:
     n: int
     x: np.ndarray
-    P: np.ndarray
+    lower: np.ndarray  # the covariance's lower triangle (``pack_lower``)
+    vehicle_rows: np.ndarray  # its first N_VEHICLE rows, whole (the vehicle block may be asymmetric)
     blocks: dict
     first: dict
     phi: np.ndarray | None
-    buffer: np.ndarray | None = None  # the storage P is a view of (for reuse)
+    buffer: np.ndarray | None = None  # the storage ``lower`` is a view of (for reuse)
+
+    @property
+    def P(self) -> np.ndarray:
+        """The covariance (a new array)."""
+        P = np.empty((self.n, self.n))
+        unpack_lower(self.lower, P)
+        fill_upper(P, self.vehicle_rows)
+        return P
+
+    def row_blocks(self):
+        """The covariance's rows, whole, a block of rows at a time: ``(r0, r1, rows)`` with
+        ``rows`` (r1 - r0, n) a buffer reused for the next block (to write out, not to keep)."""
+        n = self.n
+        blocks, o = [], 0
+        for r0, r1 in lower_blocks(n):
+            blocks.append((r0, r1, self.lower[o : o + (r1 - r0) * r1].reshape(r1 - r0, r1)))
+            o += (r1 - r0) * r1
+        buf = np.empty((PACK_BLOCK, n))
+        for i, (r0, r1, low) in enumerate(blocks):
+            rows = buf[: r1 - r0]
+            rows[:, :r1] = low
+            d = rows[:, r0:r1]
+            iu = np.triu_indices(r1 - r0, 1)
+            d[iu] = d.T[iu]
+            for b0, b1, later in blocks[i + 1 :]:
+                rows[:, b0:b1] = later[:, r0:r1].T
+            if r0 < N_VEHICLE:
+                rows[: N_VEHICLE - r0] = self.vehicle_rows[r0:]
+            yield r0, r1, rows

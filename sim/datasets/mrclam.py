@@ -64,8 +64,15 @@ INITIALIZER_PARAMS = {
 }
 
 
-def initializer_params(name: str) -> dict:
-    return dict(INITIALIZER_PARAMS["inverse-depth" if name == "inverse-depth" else "delayed"])
+def initializer_params(name: str, early: str = "none", unpaired: str = "drop") -> dict:
+    """The thresholds of ``name``; a delayed one with inverse-depth features (``early``,
+    ``unpaired``) gets the features' too."""
+    if name == "inverse-depth":
+        return dict(INITIALIZER_PARAMS["inverse-depth"])
+    out = dict(INITIALIZER_PARAMS["delayed"])
+    if early != "none" or unpaired != "drop":
+        out.update(INITIALIZER_PARAMS["inverse-depth"], early=early, unpaired=unpaired)
+    return out
 
 
 class DatasetError(ValueError):
@@ -230,6 +237,8 @@ class RunConfig:
     #: first landmarks and the heading anchored by ranges, bearings only afterwards).
     range_for: float | None = None
     initializer_params: dict | None = None  # None: INITIALIZER_PARAMS for the initializer
+    early: str = "none"  # a delayed initializer's early features (initializer.early)
+    unpaired: str = "drop"  # and what its candidates decided without a pair become (initializer.unpaired)
 
 
 @dataclass
@@ -252,7 +261,7 @@ def run(ds: Dataset, rc: RunConfig, progress=None) -> RunResult:
         # The robot's starting frame is the map's frame: it starts at the origin, known.
         P0_sigma=(1e-4, 1e-3, 1e-3, 1e-4, 1e-4),
     )
-    params = initializer_params(rc.initializer) if rc.initializer_params is None else rc.initializer_params
+    params = initializer_params(rc.initializer, rc.early, rc.unpaired) if rc.initializer_params is None else rc.initializer_params
     init = make_initializer(rc.initializer, **params)
     filt = EkfSlam(cfg, init, motion=OdometryMotion(rc.odometry_density, scale_of(ds, rc)),
                    updates=[BearingUpdate(rc.sigma_range)])
@@ -365,10 +374,9 @@ def features_at_end(filt: EkfSlam) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     first-order covariance. They are not in the map (the score counts converted landmarks only);
     they are reported beside it, since they are estimates in the state, fused like the rest."""
     out = {}
-    if filt.initializer.name == "inverse-depth":
-        for p in filt.pending():
-            if p.point is not None and np.all(np.isfinite(p.cov)):
-                out[p.source_id] = (p.point.copy(), p.cov.copy())
+    for p in filt.pending():
+        if p.feature and p.point is not None and np.all(np.isfinite(p.cov)):
+            out[p.source_id] = (p.point.copy(), p.cov.copy())
     return out
 
 
@@ -385,7 +393,8 @@ def result_json(ds: Dataset, rc: RunConfig, rr: RunResult) -> dict:
         "inverse_depth_at_end": _rows(features),
         "frame": "the robot's starting frame (x forward, y left, origin at its start); covariance in m^2",
         "robot": ds.robot,
-        "initializer": rc.initializer,
+        "initializer": rc.initializer + ("" if rc.early == "none" else f"+early={rc.early}")
+        + ("" if rc.unpaired == "drop" else f"+unpaired={rc.unpaired}"),
         "with_range": rc.with_range,
         "noise": {"sigma_bearing": rc.sigma_bearing, "sigma_range": rc.sigma_range,
                   "odometry_density": list(rc.odometry_density), "odometry_scale": list(scale_of(ds, rc))},

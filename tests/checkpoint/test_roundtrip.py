@@ -11,14 +11,14 @@ from service.samples import ImuSample
 
 from .conftest import feed, filter_after, make_cfg
 
-INITIALIZERS = ["constrained", "parallax-threshold", "first-pair", "inverse-depth"]
+INITIALIZERS = ["constrained", "parallax-threshold", "first-pair", "inverse-depth", "constrained+early"]
 
 
 def assert_same_filter(a, b):
     sa, sb = a.state, b.state
     assert sa.n == sb.n and a.t == b.t
     assert sa._x[: sa.n].tobytes() == sb._x[: sb.n].tobytes()
-    assert sa._P[: sa.n, : sa.n].tobytes() == sb._P[: sb.n, : sb.n].tobytes()  # bit-identical, raw
+    assert sa.covariance().tobytes() == sb.covariance().tobytes()  # bit-identical, unflushed
     assert (sa._phi is None) == (sb._phi is None)
     if sa._phi is not None:
         assert sa._phi.tobytes() == sb._phi.tobytes()
@@ -40,6 +40,7 @@ def assert_same_filter(a, b):
                 (s.t, s.z, s.pan, s.sigma, s.clone) for s in cb.stored]
         assert ia._n_clones == ib._n_clones and ia.max_clones == ib.max_clones
         assert repr(ia._clone_ids) == repr(ib._clone_ids)
+        assert ia.features == ib.features
     else:
         assert ia.features == ib.features
 
@@ -47,6 +48,8 @@ def assert_same_filter(a, b):
 @pytest.mark.parametrize("initializer", INITIALIZERS)
 def test_round_trip_is_bit_identical_and_continues_identically(run, tmp_path, initializer):
     cfg, filt, seq = filter_after(run, 25.0, initializer)
+    if initializer.endswith("+early"):
+        assert filt.initializer.features
     assert filt.landmarks and filt.state._phi is not None
     if initializer != "first-pair":  # it decides at the second sighting: rarely anything pending
         assert filt.initializer.candidate_count()
@@ -70,6 +73,25 @@ def test_round_trip_is_bit_identical_and_continues_identically(run, tmp_path, in
     feed(restored, seq2, rest)
     assert len(filt.landmarks) > len(ck.landmark_ids)  # it mapped more on the way
     assert_same_filter(filt, restored)
+
+
+def test_the_file_written_in_pieces_is_the_plain_msgpack_encoding(run, tmp_path):
+    """The writer streams the covariance's bytes (one copy of P, not four): the file must be
+    byte for byte what packing the whole body at once gives."""
+    import msgpack
+
+    cfg, filt, _ = filter_after(run, 10.0)
+    st = filt.state
+    path = tmp_path / "f.ckpt"
+    checkpoint.write(str(path), filt, cfg.raw, {"wall": 0})
+    data = path.read_bytes()
+    head = msgpack.unpackb(data, raw=False)
+    body = msgpack.unpackb(head["body"], raw=False)
+    assert body["state"]["P"]["data"] == st.covariance().astype("<f8").tobytes()
+    assert msgpack.packb(body, use_bin_type=True) == head["body"]
+    whole = {"format": checkpoint.FORMAT, "version": checkpoint.VERSION, "sha256": head["sha256"], "body": head["body"]}
+    assert msgpack.packb(whole, use_bin_type=True) == data == checkpoint.dumps(filt, cfg.raw, {"wall": 0})
+    assert checkpoint.frame(head["body"]) == data
 
 
 def test_engine_restore_reanchors_on_the_first_sample_and_relocalizes(run, tmp_path):

@@ -10,7 +10,7 @@ import pytest
 from service.estimator import state as state_mod
 from service.estimator.filter import EkfSlam, FilterConfig
 from service.estimator.initializers import make_initializer
-from service.estimator.state import State, StateError, symmetric_downdate
+from service.estimator.state import State, StateError, lower_downdate
 from service.estimator.triangulation import intersect
 from service.estimator.vehicle import N_VEHICLE, POSE
 from service.samples import BearingFrame, ImuSample
@@ -27,17 +27,56 @@ def random_state(n_blocks=12, size=2, seed=0, max_dim=200):
 
 @pytest.mark.parametrize("n", [7, 128, 300])
 @pytest.mark.parametrize("in_place", [True, False])
-def test_symmetric_downdate_is_the_rank_m_update_and_exactly_symmetric(n, in_place):
+def test_lower_downdate_is_the_rank_m_update_on_the_lower_triangle_and_reads_nothing_above(n, in_place):
     rng = np.random.default_rng(n)
     A = rng.standard_normal((n, n))
     P = A @ A.T + n * np.eye(n)
     W = rng.standard_normal((n, 9))
     expected = P - W @ W.T
-    src = P.copy()
+    src = np.tril(P) + np.triu(np.full((n, n), np.nan), 1)  # the upper triangle is stale
     dst = src if in_place else np.full((n, n), np.nan)
-    symmetric_downdate(src, W, dst)
-    np.testing.assert_allclose(dst, expected, rtol=0, atol=1e-12 * np.abs(P).max())
-    assert np.array_equal(dst, dst.T)
+    lower_downdate(src, W, dst)
+    low = np.tril_indices(n)
+    np.testing.assert_allclose(dst[low], expected[low], rtol=0, atol=1e-12 * np.abs(P).max())
+    for r0 in range(0, n, state_mod.UPDATE_BLOCK):  # each diagonal block whole and symmetric
+        d = np.tril(dst[r0 : r0 + state_mod.UPDATE_BLOCK, r0 : r0 + state_mod.UPDATE_BLOCK])
+        assert np.all(np.isfinite(d))
+
+
+def test_every_reader_sees_the_symmetric_covariance_the_upper_triangle_is_never_read():
+    st = random_state(n_blocks=80, seed=13, max_dim=400)  # 165 states: two update blocks
+    F = np.eye(N_VEHICLE) + np.random.default_rng(1).standard_normal((N_VEHICLE, N_VEHICLE)) * 0.2
+    st.propagate_vehicle(st.x[:N_VEHICLE], F, np.eye(N_VEHICLE) * 1e-3)
+    st.flush()
+    P = st.P
+    n = st.n
+    iu = np.triu_indices(n, 1)
+    poison = iu[0] >= N_VEHICLE  # the map's upper triangle: stale storage
+    st._P[iu[0][poison], iu[1][poison]] = np.nan
+    np.testing.assert_array_equal(st.P, P)
+    cols = [0, 3, 40, 41, 160]
+    np.testing.assert_array_equal(st.columns(cols), P[:, cols])
+    idx = np.array([[1, 7, 8, 100], [150, 3, 20, 21]])
+    np.testing.assert_array_equal(st.sub_covs(idx), np.stack([P[np.ix_(i, i)] for i in idx]))
+    np.testing.assert_array_equal(st.cov(("b", 30)), P[65:67, 65:67])
+    means, covs = st.means_covs([("b", 30), ("b", 2)])
+    np.testing.assert_array_equal(covs, [P[65:67, 65:67], P[9:11, 9:11]])
+    np.testing.assert_array_equal(means, [st.x[65:67], st.x[9:11]])
+    st.check_health()
+    rng = np.random.default_rng(2)
+    G = rng.standard_normal((2, 6))
+    ref = dense_augment(P, [3, 4, 60, 61, 62, 140], G, np.eye(2))
+    st.augment("new", [0.0, 0.0], [3, 4, 60, 61, 62, 140], G, np.eye(2))
+    np.testing.assert_allclose(st.P, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    W = rng.standard_normal((st.n, 4)) * 0.01
+    st.apply_correction(np.zeros(st.n), W)
+    ref = ref - W @ W.T
+    np.testing.assert_allclose(st.P, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    st.remove_many([("b", 2), ("b", 50)])
+    keep = np.r_[0:9, 11:105, 107:st.n + 4]
+    Pr = st.P
+    np.testing.assert_array_equal(Pr[N_VEHICLE:], Pr[:, N_VEHICLE:].T)  # all but the vehicle block
+    np.testing.assert_allclose(Pr, ref[np.ix_(keep, keep)], rtol=0, atol=1e-12 * np.abs(ref).max())
 
 
 def test_a_rollback_restores_every_bit_after_flush_update_augment_and_removal():
@@ -184,7 +223,8 @@ def test_block_size_does_not_change_the_update():
         old, state_mod.UPDATE_BLOCK = state_mod.UPDATE_BLOCK, block
         try:
             P = st.P.copy()
-            symmetric_downdate(P, W, P)
+            lower_downdate(P, W, P)
+            P = np.tril(P) + np.tril(P, -1).T
         finally:
             state_mod.UPDATE_BLOCK = old
         out.append(P)
@@ -197,10 +237,96 @@ def test_a_snapshot_reuses_the_storage_of_the_one_it_replaces():
     st.apply_correction(np.zeros(st.n), np.random.default_rng(0).standard_normal((st.n, 2)) * 0.01)
     x, P = st.x.copy(), st.P.copy()
     new = st.snapshot(reuse=old)
-    assert new.buffer is old.buffer and np.shares_memory(new.P, old.buffer)
+    assert new.buffer is old.buffer and np.shares_memory(new.lower, old.buffer)
     st.remove_many([("b", 0)])
     st.restore(new)
     np.testing.assert_array_equal(st.x, x)
     np.testing.assert_array_equal(st.P, P)
     big = random_state(n_blocks=60, seed=5)
     assert big.snapshot(reuse=new).buffer is not new.buffer  # too small: new storage
+
+
+def test_a_snapshot_is_half_a_copy_and_restores_every_bit_with_an_asymmetric_vehicle_block():
+    st = random_state(n_blocks=150, seed=11, max_dim=400)  # 305 states: several row blocks
+    F = np.eye(N_VEHICLE) + np.random.default_rng(3).standard_normal((N_VEHICLE, N_VEHICLE)) * 0.3
+    st.propagate_vehicle(st.x[:N_VEHICLE], F, np.eye(N_VEHICLE) * 1e-3)
+    st.flush()
+    P = st.P.copy()
+    assert not np.array_equal(P[:N_VEHICLE, :N_VEHICLE], P[:N_VEHICLE, :N_VEHICLE].T)  # F P F^T rounds
+    snap = st.snapshot()
+    assert snap.lower.size + snap.vehicle_rows.size < 0.6 * P.size
+    np.testing.assert_array_equal(snap.P, P)
+    st.apply_correction(np.zeros(st.n), np.random.default_rng(4).standard_normal((st.n, 3)) * 0.01)
+    st.remove_many([("b", k) for k in range(0, 150, 2)])
+    st.restore(snap)
+    assert st.P.tobytes() == P.tobytes()
+
+
+def dense_augment(P, idx, G, noise):
+    """``A P A^T + [0, 0; 0, noise]`` with ``A = [I; G at idx]``, written out."""
+    n, k = P.shape[0], G.shape[0]
+    out = np.zeros((n + k, n + k))
+    out[:n, :n] = P
+    out[n:, :n] = G @ P[idx, :]
+    out[:n, n:] = out[n:, :n].T
+    out[n:, n:] = G @ P[np.ix_(idx, idx)] @ G.T + noise
+    return out
+
+
+def test_the_covariance_follows_the_state_size_across_re_layouts_in_and_out_of_transactions():
+    """The row stride grows with the state (a re-layout every few dozen states) and shrinks
+    after large removals; inside a transaction a re-layout must leave the rollback point intact."""
+    rng = np.random.default_rng(12)
+    st = State(1000, rng.standard_normal(N_VEHICLE), np.eye(N_VEHICLE) * 0.1)
+    caps = {st._cap}
+    grown_in_txn = 0
+    for i in range(220):
+        grows = st.n + 2 > st._cap
+        txn = grows or i % 3 == 1  # every growth inside a transaction, every other one rolled back
+        before = (st.n, st.P.copy(), st._cap)
+        if txn:
+            st.begin()
+        G = rng.standard_normal((2, 3))
+        expected = dense_augment(st.P, list(POSE), G, np.eye(2))
+        st.augment(("b", i), rng.standard_normal(2), list(POSE), G, np.eye(2))
+        np.testing.assert_allclose(st.P, expected, rtol=0, atol=1e-9)
+        grown_in_txn += grows
+        if txn and (grown_in_txn % 2 if grows else i % 2):
+            st.rollback()
+            assert st.n == before[0] and st.P.tobytes() == before[1].tobytes()
+            st.augment(("b", i), rng.standard_normal(2), list(POSE), G, np.eye(2))
+        elif txn:
+            st.commit()
+        caps.add(st._cap)
+        assert st.n <= st._cap <= state_mod.capacity(st.n, st.max_dim)
+    assert len(caps) > 4  # it did re-lay out, up
+    big = st._cap
+    for txn in (False, True):
+        keep = [k for k in st.keys()][: (st.n - N_VEHICLE) // 8]
+        gone = [k for k in st.keys() if k not in keep]
+        idx = np.r_[np.arange(N_VEHICLE), np.concatenate([st.block(k).indices for k in keep])]
+        expected = st.P[np.ix_(idx, idx)]
+        if txn:
+            st.begin()
+        st.remove_many(gone)
+        if txn:
+            st.commit()
+        np.testing.assert_array_equal(st.P, expected)
+        assert st._cap < big  # and down
+        for k in keep[:3]:
+            np.testing.assert_array_equal(st.cov(k), expected[st.block(k).offset:][:2, st.block(k).offset:][:, :2])
+        # grow back for the second round
+        for i in range(220, 400):
+            st.augment(("c", txn, i), rng.standard_normal(2), list(POSE), rng.standard_normal((2, 3)), np.eye(2))
+        big = st._cap
+
+
+def test_storage_past_the_live_block_is_given_back():
+    flat = state_mod.reserved_zeros(1 << 20)
+    flat[:] = 1.0
+    state_mod.release_beyond(flat, 1000)
+    assert flat[:1000].min() == 1.0
+    import mmap
+
+    first = -(-8 * 1000 // mmap.PAGESIZE) * mmap.PAGESIZE // 8  # the first whole page past them
+    assert flat[first - 1] == 1.0 and flat[first] == 0.0 and flat[-1] == 0.0  # released: zeros again
