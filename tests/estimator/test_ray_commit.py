@@ -5,7 +5,6 @@ chosen pair's intersection (docs/estimator.md#consistency-of-the-default-filter)
 rays both commits are the same linear-Gaussian conditioning, so they must give the same
 posterior; with noisy rays the landmark's first estimate must be the rays' least-squares point.
 """
-import copy
 import math
 
 import numpy as np
@@ -58,8 +57,7 @@ def test_with_exact_rays_the_ray_commit_is_the_pair_commit(jacobians):
     # commits linearize at it, and the QR split (two rows define the landmark, n - 2 update the
     # poses) must be the same conditioning as the pair's Gaussian plus the other bearings.
     a, cand_a = candidate_filter(jacobians, noise=0.0)
-    b = copy.deepcopy(a)
-    cand_b = b.initializer.candidates[LID]
+    b, cand_b = candidate_filter(jacobians, noise=0.0)  # the same filter, built again
     assert a.initializer._commit_rays(a.port, cand_a, widest_pair(a, cand_a), None, KEY) is not None
     b.initializer._commit_pair(b.port, cand_b, widest_pair(b, cand_b), KEY)
     np.testing.assert_allclose(a.state.x, b.state.x, atol=1e-9)
