@@ -229,15 +229,7 @@ class EkfSlam:
         None) or from a pose clone. The innovation is at the latest estimate; with FEJ the
         Jacobian is at the first estimates (the prior for the vehicle)."""
         st = self.state
-        if clone_key is None:
-            pose_idx = POSE
-            pose = st.x[list(POSE)]
-            pose_lin = self._prior_xv[list(POSE)] if self.fej and self._prior_xv is not None else pose
-        else:
-            o = st.block(clone_key).offset
-            pose_idx = (o, o + 1, o + 2)
-            pose = st.mean(clone_key)
-            pose_lin = st.first_estimate(clone_key) if self.fej else pose
+        pose_idx, pose, pose_lin = self._bearing_pose(clone_key)
         lm_off = st.block(lm_key).offset
         lm = st.mean(lm_key)
         z_hat = bearing.predict(pose, lm, pan, jacobians=False)
@@ -246,6 +238,27 @@ class EkfSlam:
         idx = np.array([*pose_idx, lm_off, lm_off + 1])
         return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
 
+    def bearing_at(self, z, pan, clone_key, point):
+        """A bearing from the vehicle (``clone_key`` None) or a clone to ``point``, a landmark
+        not yet in the state that will be appended with ``point`` as its first estimate: the
+        pose's state indices, ``Z_pose`` and ``Z_l`` at the linearization point ``bearing_row``
+        will use for it (with FEJ the pose's first estimate or prior, and ``point``), and the
+        innovation at the latest pose."""
+        pose_idx, pose, pose_lin = self._bearing_pose(clone_key)
+        z_hat = bearing.predict(pose, point, pan, jacobians=False)
+        _, Z_pose, Z_l = bearing.predict(pose_lin, point, pan)
+        return np.array(pose_idx), Z_pose, Z_l, wrap(z - z_hat)
+
+    def _bearing_pose(self, clone_key):
+        """Indices, latest estimate and linearization point of the pose a bearing is seen from."""
+        st = self.state
+        if clone_key is None:
+            pose = st.x[list(POSE)]
+            return POSE, pose, self._prior_xv[list(POSE)] if self.fej and self._prior_xv is not None else pose
+        o = st.block(clone_key).offset
+        pose = st.mean(clone_key)
+        return (o, o + 1, o + 2), pose, st.first_estimate(clone_key) if self.fej else pose
+
     def bearing_rows(self, source_id, kind, zs, pans, Rs, clone_keys, lm_key) -> list[Row]:
         """``bearing_row`` of each ``(zs[i], pans[i], Rs[i], clone_keys[i])`` against the one
         landmark ``lm_key``, built in one set of numpy calls (a stored candidate's sightings
@@ -253,6 +266,30 @@ class EkfSlam:
         k = len(zs)
         if k == 0:
             return []
+        st = self.state
+        lm_off = st.block(lm_key).offset
+        lm = st.x[lm_off : lm_off + 2]
+        pose_idx, Z_pose, Z_l, innovations = self._bearings(zs, pans, clone_keys, lm,
+                                                            st.first_estimate(lm_key) if self.fej else lm)
+        idx = np.empty((k, 5), dtype=np.intp)
+        idx[:, :3] = pose_idx
+        idx[:, 3:] = (lm_off, lm_off + 1)
+        H = np.concatenate([Z_pose, Z_l], axis=1)
+        nu = innovations.tolist()
+        return [Row(source_id, kind, idx[i], H[i], nu[i], Rs[i]) for i in range(k)]
+
+    def bearings_at(self, zs, pans, clone_keys, point):
+        """``bearing_at`` of several sightings of one ``point`` at once, stacked: pose indices
+        (k, 3), ``Z_pose`` (k, 3), ``Z_l`` (k, 2) and innovations (k,); the same values, bit for
+        bit."""
+        point = np.asarray(point, dtype=float)
+        return self._bearings(zs, pans, clone_keys, point, point)
+
+    def _bearings(self, zs, pans, clone_keys, lm, lm_lin):
+        """The batched linearization behind ``bearing_rows`` and ``bearings_at``: bearings of the
+        point ``lm`` (linearized at ``lm_lin``) from the vehicle or clones, as ``_bearing_pose``
+        and ``bearing_row`` make them one at a time."""
+        k = len(zs)
         st = self.state
         x = st.x
         vehicle_lin = (self._prior_xv if self.fej and self._prior_xv is not None else x)[list(POSE)]
@@ -266,19 +303,11 @@ class EkfSlam:
                 o = st.block(c).offset
                 idx_list.append((o, o + 1, o + 2))
                 lin_list.append(st.first_estimate(c) if self.fej else x[o : o + 3])
-        pose_idx = np.array(idx_list, dtype=np.intp)
-        pose_lin = np.array(lin_list)
-        lm_off = st.block(lm_key).offset
-        lm = x[lm_off : lm_off + 2]
-        lm_lin = st.first_estimate(lm_key) if self.fej else lm
-        z_hat = bearing.predict_many(x[pose_idx], np.broadcast_to(lm, (k, 2)), np.asarray(pans, dtype=float), False)
-        Z_pose, Z_l = bearing.jacobians_many(pose_lin, np.broadcast_to(lm_lin, (k, 2)))
-        idx = np.empty((k, 5), dtype=np.intp)
-        idx[:, :3] = pose_idx
-        idx[:, 3:] = (lm_off, lm_off + 1)
-        H = np.concatenate([Z_pose, Z_l], axis=1)
-        innovations = wrap(np.asarray(zs, dtype=float) - z_hat).tolist()
-        return [Row(source_id, kind, idx[i], H[i], innovations[i], Rs[i]) for i in range(k)]
+        pose_idx = np.array(idx_list, dtype=np.intp).reshape(k, 3)
+        pans = np.asarray(pans, dtype=float)
+        z_hat = bearing.predict_many(x[pose_idx], np.broadcast_to(lm, (k, 2)), pans, jacobians=False)
+        Z_pose, Z_l = bearing.jacobians_many(np.array(lin_list).reshape(k, 3), np.broadcast_to(lm_lin, (k, 2)))
+        return pose_idx, Z_pose, Z_l, wrap(np.asarray(zs, dtype=float) - z_hat)
 
     def vehicle_linearization_point(self) -> np.ndarray:
         """Where an update model linearizes the vehicle: its prior (the estimate before this

@@ -69,8 +69,8 @@ class InitializerPort:
         # last update as its linearization point.
         st.augment(key, st.x[list(POSE)], list(POSE), np.eye(3), first=self._filt.pose_first_estimate())
 
-    def add_block(self, key: Hashable, mean, idx, G_x, noise=None) -> None:
-        self._filt.state.augment(key, mean, idx, G_x, noise)
+    def add_block(self, key: Hashable, mean, idx, G_x, noise=None, first=None) -> None:
+        self._filt.state.augment(key, mean, idx, G_x, noise, first=first)
 
     def remove(self, keys: Sequence[Hashable]) -> None:
         self._filt.state.remove_many(list(keys))
@@ -78,8 +78,14 @@ class InitializerPort:
     def bearing_row(self, source_id, kind: str, z: float, pan: float, R: float, clone_key, lm_key) -> Row:
         return self._filt.bearing_row(source_id, kind, z, pan, R, clone_key, lm_key)
 
+    def bearing_at(self, z: float, pan: float, clone_key, point):
+        return self._filt.bearing_at(z, pan, clone_key, point)
+
     def bearing_rows(self, source_id, kind: str, zs, pans, Rs, clone_keys, lm_key) -> list[Row]:
         return self._filt.bearing_rows(source_id, kind, zs, pans, Rs, clone_keys, lm_key)
+
+    def bearings_at(self, zs, pans, clone_keys, point):
+        return self._filt.bearings_at(zs, pans, clone_keys, point)
 
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
         return self._filt.fuse(rows)

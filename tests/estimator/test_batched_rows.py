@@ -94,3 +94,24 @@ def test_fuse_sums_repeated_indices_of_a_row():
     np.testing.assert_allclose(a.x, b.x, rtol=1e-14, atol=1e-15)
     np.testing.assert_allclose(a.P, b.P, rtol=1e-12, atol=1e-15)
     assert not np.array_equal(a.P, state().P)  # the update did change the covariance
+
+
+@pytest.mark.parametrize("jacobians", ["fej", "standard"])
+def test_bearings_at_are_bearing_at_bit_for_bit(jacobians):
+    cfg = FilterConfig(x0=(0.1, 2.0, 0.5, 0.0, 0.0), P0_sigma=(0.02, 0.1, 0.1, 0.3, 0.3), jacobians=jacobians)
+    filt = EkfSlam(cfg, make_initializer("constrained"), t0=0.0)
+    filt.insert_landmark(3, [12.0, 8.0], np.eye(2))
+    for j in range(3):
+        filt.predict(ImuSample(0.01 * (j + 1), 0.1, 0.2, 0.3))
+        filt.port.clone_pose(("clone", j))
+    filt._prior_xv = filt.state.x[:5] - 0.01
+    filt.state.x[:] += RNG.normal(size=filt.state.n) * 0.05
+    keys = [("clone", 0), ("clone", 1), None, ("clone", 2)]
+    zs = RNG.uniform(-3, 3, size=len(keys)).tolist()
+    pans = RNG.uniform(-1, 1, size=len(keys)).tolist()
+    point = np.array([9.0, -4.0])
+    pose_idx, Z_pose, Z_l, nu = filt.bearings_at(zs, pans, keys, point)
+    for i, (z, pan, key) in enumerate(zip(zs, pans, keys)):
+        idx_i, Zp, Zl, nu_i = filt.bearing_at(z, pan, key, point)
+        assert np.array_equal(pose_idx[i], idx_i)
+        assert np.array_equal(Z_pose[i], Zp) and np.array_equal(Z_l[i], Zl) and nu[i] == nu_i
