@@ -165,7 +165,7 @@ class MavlinkImuDriver:
         pass  # the reader thread puts samples into the inbox itself
 
     def set_estimate(self, t, xv, P) -> None:
-        """The latest estimate, for ODOMETRY (called by the service loop each tick)."""
+        """The latest estimate, for ODOMETRY (called at each state publication; sent at its own rate)."""
         self._estimate = (t, xv.copy(), P.copy())
 
     def stats(self) -> dict:
