@@ -51,7 +51,6 @@ class Engine:
         None runs them inline (replay, tests, tools). The numbers are the same either way."""
         self.cfg = cfg
         self.executor = executor
-        self._run = executor.submit if executor is not None else (lambda fn, *args: fn(*args))
         loop = cfg.section("loop")
         h = cfg.section("health")
         self.sensors = sensors or SENSORS
@@ -63,6 +62,7 @@ class Engine:
         self.fusion = FusionBuffer(self.filt, loop["latency"], loop["max_future"], self.gap_model,
                                    h["rejoin_after"], h["min_frame_interval"], self.health, self.sensors,
                                    executor=executor)
+        self._run = self.fusion.run  # the same executor: the engine's jobs keep their place in line
         self.monitor = InnovationMonitor()
         self.snapshot_interval = h["snapshot_interval"]
         self.fusion_lag_max = h["fusion_lag_max"]
@@ -86,7 +86,7 @@ class Engine:
         self._nis_count = 0
         self._nis_over = 0
         self._state_errors_seen = 0  # filter_StateError count at the last supervision
-        self._healthy = True  # the filter's health at the last state message made while in
+        self._healthy = True  # the filter's health at the last check_health (behind a worker)
 
     # --- input -------------------------------------------------------------------------------
     def ingest(self, kind: str, payload: bytes, wall: float | None = None) -> None:

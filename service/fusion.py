@@ -80,7 +80,7 @@ class FusionBuffer:
         self.health = health or Health()
         self.registry = registry or SENSORS
         self.executor = executor
-        self._run = executor.submit if executor is not None else _call
+        self.run = executor.submit if executor is not None else _call  # run(fn, *args): a job of the back
         # The motion input ("imu": the IMU, or whatever the filter propagates with).
         self._imu: deque = deque()  # accepted, newer than the horizon (not yet handed to the back)
         # Accepted motion samples the output predictor may still need: (index, sample), until
@@ -182,7 +182,7 @@ class FusionBuffer:
             if any(abs(m.t - t) < self.min_frame_interval for t in times):
                 return f"{sensor.label}_duplicate"
             times.append(m.t)
-        self._run(self.sequencer.add_measurement, m)
+        self.run(self.sequencer.add_measurement, m)
         return None
 
     # --- clocks ------------------------------------------------------------------------------
@@ -190,7 +190,7 @@ class FusionBuffer:
         """Leave the old clock for the new one that ``samples`` run on; the map is kept."""
         old = self.latest_imu_t
         self.flush()  # what the old clock still had behind the horizon
-        self._run(self._drop_waiting)
+        self.run(self._drop_waiting)
         self._times.clear()
         t0 = samples[0].t
         if self._on_clock < self.rejoin_after:
@@ -198,7 +198,7 @@ class FusionBuffer:
             # the outlier (a stray sample before the stream began). Nothing was integrated on
             # it, so the filter only takes the new time.
             if self.t_fused is not None:
-                self._run(self.filt_reanchor, t0, np.zeros(vehicle.N_VEHICLE))
+                self.run(self.filt_reanchor, t0, np.zeros(vehicle.N_VEHICLE))
                 self.t_fused = t0
             self.rejected["imu_clock_outlier"] += 1
         elif old is not None and self.t_fused is not None and 0.0 < t0 - self.t_fused <= self.gap_model.max_bridge:
@@ -219,7 +219,7 @@ class FusionBuffer:
             self._accept_imu(s)
 
     def _reanchor_filter(self, t: float, gap: float, speed_unknown: bool = False) -> None:
-        self._run(self._reanchor_now, t, gap, speed_unknown)
+        self.run(self._reanchor_now, t, gap, speed_unknown)
         self.t_fused = t
 
     # The back's jobs (run by the executor, in order).
@@ -249,7 +249,7 @@ class FusionBuffer:
         assert self._resume is not None
         (t_ck, callback), self._resume = self._resume, None
         gap = s.t - t_ck if s.t > t_ck else self.gap_model.unknown_gap
-        self._run(self._resume_now, s.t, gap, callback)
+        self.run(self._resume_now, s.t, gap, callback)
         self.t_fused = s.t
         self.rejected["imu_resumed"] += 1
 
@@ -266,7 +266,7 @@ class FusionBuffer:
         while self._imu and self._imu[0][1].t <= horizon:
             index, s = self._imu.popleft()
             self.t_fused = s.t
-            self._run(self._fuse, index, s)
+            self.run(self._fuse, index, s)
         fused = self._fused_index if self.executor is None else self._anchor[0]
         while self._recent and self._recent[0][0] <= fused:
             self._recent.popleft()

@@ -145,10 +145,6 @@ class Service:
         return self.engine.state_message() if name == "state" else self.engine.map_message()
 
     # --- a step: the tick, or an input's arrival -----------------------------------------------
-    def tick(self, now: float) -> None:
-        """One tick (the tests drive the service with it)."""
-        self.step(now, tick=True)
-
     def step(self, now: float, tick: bool) -> None:
         """Inputs are taken and the state published on every step, beside a running fusion
         job (the fusion front shares nothing with it but the health word and the job queue);
@@ -191,7 +187,7 @@ class Service:
 
     def _take_inputs(self, now: float) -> None:
         eng, inputs = self.engine, self.inputs
-        assert inputs is not None and self.outputs is not None, "tick() outside `async with service`"
+        assert inputs is not None and self.outputs is not None, "step() outside `async with service`"
         inputs.pump()
         for d in inputs.links:  # a MAVLink link's health becomes the estimator's
             st = d.stats()
@@ -223,7 +219,8 @@ class Service:
     def _step_inside(self, now: float, tick: bool) -> None:
         eng, outputs, worker = self.engine, self.outputs, self.worker
         assert outputs is not None
-        eng.check_health()
+        if worker is not None:  # inline, every status computes it afresh
+            eng.check_health()
         for r in eng.take_results():
             outputs.publish("status", protocol.status_message(r.t, r.statuses, r.sample))
         if tick and not self._state_since_tick:

@@ -58,11 +58,12 @@ async def test_a_fusion_job_that_does_not_end_holds_back_neither_states_nor_imu(
         assert await _until(started.is_set)
         n0, t0 = len(states), states[-1]["t"]
         await publish(1.5)
+        # States keep coming, and they carry the IMU taken beside the stuck job, up to its last sample.
+        assert await _until(lambda: states[-1]["t"] == pytest.approx(t_imu[0], abs=1e-9)), \
+            f"the newest state is at {states[-1]['t']}, the newest IMU sample at {t_imu[0]}"
         held = states[n0:]
-        # States kept coming, and they carry the IMU taken beside the stuck job.
         assert len(held) >= 20, f"{len(held)} states while the fusion job ran"
         assert held[-1]["t"] > t0 + 1.0
-        assert held[-1]["t"] == pytest.approx(t_imu[0], abs=0.05)
         # The estimate is dead reckoning from an old fused one: said so, never `tracking`.
         assert "fusion_behind" in held[-1]["flags"] and held[-1]["status"] != "tracking"
         assert svc.worker.pending > 100  # the work waits, none lost
