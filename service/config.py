@@ -151,7 +151,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "max_wait": (_D.max_wait, "s", "delayed: a candidate older than this is decided now"),
         "hopeless_after": (_D.hopeless_after, "", "delayed: sightings after which a candidate with no admissible pair may be evicted when the clone budget is full"),
         "early": (_D.early, "", "delayed: none, or inverse-depth: a candidate is also an inverse-depth feature whose bearings update the vehicle at once; the pair still decides when to commit (docs/method.md#inverse-depth-features)"),
-        "unpaired": (_D.unpaired, "", "delayed: a candidate decided without an admissible pair is dropped (drop), or becomes an inverse-depth feature from its stored sightings (inverse-depth)"),
+        "unpaired": (_D.unpaired, "", "delayed: a candidate decided without a good enough pair has its landmark marginalized out of its stored rays, which then constrain the poses that saw it (marginalize), is dropped with them (drop), or becomes an inverse-depth feature from them (inverse-depth); docs/estimator.md#the-forward-camera"),
         # Inverse depth (Civera): docs/method.md.
         "rho0": (_I.rho0, "1/m", "inverse-depth (and the delayed initializers' features, initializer.early/unpaired): initial inverse depth of a feature"),
         "sigma_rho": (_I.sigma_rho, "1/m", "inverse-depth: its standard deviation"),

@@ -320,8 +320,10 @@ class EkfSlam:
         src = self._prior_xv if self.fej and self._prior_xv is not None else self.state.x
         return src[list(POSE)].copy()
 
-    def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
-        statuses = fuse(self.state, rows, self.config.gate, math.nan if self.t is None else self.t)
+    def fuse(self, rows: list[Row], gate: float | None = None) -> list[MeasurementStatus]:
+        """Gate each row at ``gate`` (the configured per-bearing gate by default) and fuse."""
+        statuses = fuse(self.state, rows, self.config.gate if gate is None else gate,
+                        math.nan if self.t is None else self.t)
         for s in statuses:
             self.counters["fused" if s.fused else f"rejected_{s.reason}"] += 1
         return statuses

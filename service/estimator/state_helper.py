@@ -87,8 +87,8 @@ class InitializerPort:
     def bearings_at(self, zs, pans, clone_keys, point):
         return self._filt.bearings_at(zs, pans, clone_keys, point)
 
-    def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
-        return self._filt.fuse(rows)
+    def fuse(self, rows: list[Row], gate: float | None = None) -> list[MeasurementStatus]:
+        return self._filt.fuse(rows, gate)
 
     def map_landmark(self, source_id: int, key: Hashable, record: InitRecord) -> None:
         self._filt.add_landmark(source_id, record, key)

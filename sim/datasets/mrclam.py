@@ -23,6 +23,7 @@ from scipy.stats import chi2
 from service.estimator.bearing_update import BearingUpdate
 from service.estimator.filter import EkfSlam, FilterConfig, TimeError
 from service.estimator.initializers import make_initializer
+from service.estimator.initializers.delayed import DelayedParams
 from service.estimator.odometry import OdometryMotion
 from service.estimator.state import StateError
 from service.samples import BearingFrame, OdometrySample
@@ -64,14 +65,14 @@ INITIALIZER_PARAMS = {
 }
 
 
-def initializer_params(name: str, early: str = "none", unpaired: str = "drop") -> dict:
+def initializer_params(name: str, early: str = "none", unpaired: str = DelayedParams.unpaired) -> dict:
     """The thresholds of ``name``; a delayed one with inverse-depth features (``early``,
     ``unpaired``) gets the features' too."""
     if name == "inverse-depth":
         return dict(INITIALIZER_PARAMS["inverse-depth"])
-    out = dict(INITIALIZER_PARAMS["delayed"])
-    if early != "none" or unpaired != "drop":
-        out.update(INITIALIZER_PARAMS["inverse-depth"], early=early, unpaired=unpaired)
+    out = dict(INITIALIZER_PARAMS["delayed"], unpaired=unpaired)
+    if DelayedParams(early=early, unpaired=unpaired).uses_features:
+        out.update(INITIALIZER_PARAMS["inverse-depth"], early=early)
     return out
 
 
@@ -238,7 +239,7 @@ class RunConfig:
     range_for: float | None = None
     initializer_params: dict | None = None  # None: INITIALIZER_PARAMS for the initializer
     early: str = "none"  # a delayed initializer's early features (initializer.early)
-    unpaired: str = "drop"  # and what its candidates decided without a pair become (initializer.unpaired)
+    unpaired: str = DelayedParams.unpaired  # and what its candidates decided without a pair become (initializer.unpaired)
 
 
 @dataclass
@@ -394,7 +395,7 @@ def result_json(ds: Dataset, rc: RunConfig, rr: RunResult) -> dict:
         "frame": "the robot's starting frame (x forward, y left, origin at its start); covariance in m^2",
         "robot": ds.robot,
         "initializer": rc.initializer + ("" if rc.early == "none" else f"+early={rc.early}")
-        + ("" if rc.unpaired == "drop" else f"+unpaired={rc.unpaired}"),
+        + ("" if rc.unpaired == DelayedParams.unpaired else f"+unpaired={rc.unpaired}"),
         "with_range": rc.with_range,
         "noise": {"sigma_bearing": rc.sigma_bearing, "sigma_range": rc.sigma_range,
                   "odometry_density": list(rc.odometry_density), "odometry_scale": list(scale_of(ds, rc))},

@@ -109,7 +109,9 @@ class FilterPort(Protocol):
         """``bearing_at`` of several sightings of one point, built at once and stacked."""
         ...
 
-    def fuse(self, rows: list[Row]) -> list[MeasurementStatus]: ...
+    def fuse(self, rows: list[Row], gate: float | None = None) -> list[MeasurementStatus]:
+        """Gate each row at ``gate`` (default: the filter's per-bearing gate), fuse the rest."""
+        ...
 
     def map_landmark(self, source_id: int, key: Hashable, record: "InitRecord") -> None:
         """Block ``key`` is now the map landmark ``source_id``."""

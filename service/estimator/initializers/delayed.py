@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.stats import chi2
 
 from ..angles import wrap
 from ..triangulation import MIN_ABS_SIN, Intersection
@@ -40,7 +41,7 @@ from .base import InitRecord, Initializer, Pending, require_positive_fields
 
 NAN = float("nan")
 EARLY = ("none", "inverse-depth")
-UNPAIRED = ("drop", "inverse-depth")
+UNPAIRED = ("drop", "inverse-depth", "marginalize")
 
 
 @dataclass(frozen=True)
@@ -88,9 +89,11 @@ class DelayedParams:
     #: sighting, whose bearings update the vehicle before the pair is chosen; "none": the
     #: candidate's bearings wait for the pair.
     early: str = "none"
-    #: A candidate decided without an admissible pair: "drop" it with its stored bearings, or
-    #: make it an "inverse-depth" feature from them (converted later by the linearity index).
-    unpaired: str = "drop"
+    #: A candidate decided without a good enough pair: "drop" it with its stored bearings, make
+    #: it an "inverse-depth" feature from them (converted later by the linearity index), or
+    #: "marginalize" its landmark out of its stored rays and fuse what is left, a constraint
+    #: on the poses that saw it (the multi-state constraint of an MSCKF).
+    unpaired: str = "marginalize"
 
     def __post_init__(self) -> None:
         require_positive_fields(self, skip=("early", "unpaired"))
@@ -105,7 +108,7 @@ class DelayedParams:
 
     @property
     def uses_features(self) -> bool:
-        return self.early != "none" or self.unpaired != "drop"
+        return self.early != "none" or self.unpaired == "inverse-depth"
 
 
 @dataclass(slots=True)
@@ -458,7 +461,8 @@ class DelayedInitializer(Initializer):
         if choice is not None:
             self.counters[f"initialized_on_{why}"] += 1
             return self._initialize(port, cand, choice, None, why)
-        self.counters[f"{'to_feature' if self.params.unpaired != 'drop' else 'dropped'}_{why}"] += 1
+        outcome = {"drop": "dropped", "inverse-depth": "to_feature", "marginalize": "marginalized"}[self.params.unpaired]
+        self.counters[f"{outcome}_{why}"] += 1
         return self._unpaired(port, cand)
 
     def _unpaired(self, port, cand: Candidate) -> list[MeasurementStatus]:
@@ -466,7 +470,9 @@ class DelayedInitializer(Initializer):
         inverse-depth feature if ``unpaired`` says so, and is dropped otherwise."""
         lid = cand.source_id
         statuses: list[MeasurementStatus] = []
-        if self.params.unpaired == "drop":
+        if self.params.unpaired == "marginalize" and lid not in self.features:
+            statuses += self._marginalize(port, cand)
+        elif self.params.unpaired in ("drop", "marginalize"):
             if lid in self.features:
                 port.remove([idf.feature_key(lid)])
                 del self.features[lid]
@@ -485,6 +491,47 @@ class DelayedInitializer(Initializer):
                 self.features[lid] = (cand.first_t, cand.seen)
         self._discard(port, cand)
         return statuses
+
+    def _marginalize(self, port, cand: Candidate) -> list[MeasurementStatus]:
+        """The stored rays of a candidate that will not be mapped, as a constraint on the poses
+        that saw it: linearized at their least-squares point, their component along the
+        point's Jacobian (the two ``Q1`` rows of ``_commit_rays``) is what would place the
+        point and is left out; the ``n - 2`` rows that do not involve it are fused. On a forward
+        camera most landmarks leave the view before any pair is good enough to map them, and
+        these rows are then all that their bearings tell about the vehicle's motion. Nothing
+        is fused unless the rays meet in front of every camera within ``[r_min, r_max]``
+        (counted: ``marginalize_no_point``) and jointly pass a chi-square test
+        (``marginalize_gate``)."""
+        n = len(cand.stored)
+        if n < 3:
+            self.counters["marginalize_too_few"] += 1
+            return []
+        pairs = [p for p in self._pairs(port, [(cand.stored[0], s) for s in cand.stored[1:]])
+                 if p is not None and p.ix.r1 > 0 and p.ix.r2 > 0]
+        start = max(pairs, key=lambda p: abs(p.ix.parallax)).ix.point if pairs else None
+        point = None if start is None else self._ray_solution(port, cand.stored, start)
+        if point is None:
+            self.counters["marginalize_no_point"] += 1
+            return []
+        sights = cand.stored
+        pose_idx, Z_pose, Z_l, innovations = port.bearings_at(
+            [s.z for s in sights], [s.pan for s in sights], [s.clone for s in sights], point)
+        w = np.array([1.0 / s.sigma for s in sights])
+        idx = pose_idx.reshape(-1)
+        H_p = np.zeros((n, 3 * n))
+        H_p.reshape(n, n, 3)[np.arange(n), np.arange(n)] = Z_pose * w[:, None]
+        Q, _ = np.linalg.qr(Z_l * w[:, None], mode="complete")
+        Q2 = Q[:, 2:]
+        H_null, nu_null = Q2.T @ H_p, Q2.T @ (innovations * w)
+        S = H_null @ port.sub_cov(idx) @ H_null.T + np.eye(n - 2)
+        if float(nu_null @ np.linalg.solve(S, nu_null)) > float(chi2.ppf(MARGINALIZE_GATE, n - 2)):
+            self.counters["marginalize_gate"] += 1
+            return []
+        self.counters["marginalized_rows"] += n - 2
+        # Gated together above: the rows are one arbitrary basis of the rays' null space, so a
+        # gate per row would be a test of that basis, not of the bearings.
+        rows = [Row(cand.source_id, "stored", idx, H_null[i], float(nu_null[i]), 1.0) for i in range(n - 2)]
+        return port.fuse(rows, gate=math.inf)
 
     def _discard(self, port, cand: Candidate) -> None:
         """The candidate and its clones go; its early feature, if any, stays."""
@@ -624,6 +671,9 @@ class DelayedInitializer(Initializer):
 
 #: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
 RAY_ITERATIONS = 10
+#: Joint chi-square probability a marginalized candidate's rows must pass together (one
+#: inconsistent id must not move the poses: per row, the filter's gate would let it in part).
+MARGINALIZE_GATE = 0.99
 
 
 def _index(stored: list[Sighting], s: Sighting) -> int:
