@@ -272,7 +272,8 @@ def targets(res: dict) -> list[tuple[str, str, bool | None]]:
     lr = res.get("long_run")
     if lr:
         out.append((f"zero deadline misses at {lr['landmarks']} landmarks over the long run ({lr['window_s'] / 60:.1f} min)",
-                    f"{lr['deadline_misses']} of {lr['ticks']}", lr["deadline_misses"] == 0))
+                    f"{lr['deadline_misses']} of {lr['ticks']} ({causes(lr)}; an empty loop beside it: {null_loop(lr)})",
+                    lr["deadline_misses"] == 0))
     if 1000 in s:
         v = s[1000]["miss_rate"]
         out.append(("under 0.1% deadline misses at 1000", "-" if v is None else f"{100 * v:.3f}%", v is not None and v < 1e-3))
@@ -290,6 +291,18 @@ def targets(res: dict) -> list[tuple[str, str, bool | None]]:
         v = s[1000]["rss_mb"]["max"]
         out.append(("resident memory under 200 MB at 1000", f"{v:.0f} MB", v < 200))
     return out
+
+
+def causes(r: dict) -> str:
+    c = {k: v for k, v in (r.get("miss_causes") or {}).items() if v}
+    return ", ".join(f"{k} {v}" for k, v in c.items()) or "-"
+
+
+def null_loop(r: dict) -> str:
+    z = r.get("null_loop") or {}
+    if "deadline_misses" not in z:
+        return "-"
+    return f"{z['deadline_misses']} misses of {z['ticks']} ticks, {fmt(z['max_late_ms'])} ms late at most"
 
 
 def markdown(res: dict, made: list[str], cmd: str) -> str:
@@ -360,13 +373,21 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
               f"10 mapped bearings, in real time; {s[0]['window_s']:.0f} s measured after a warm-up. Deadline misses are the "
               "loop's own count (a tick started more than one period late); the state interval is the time between "
               "states as received by the subscriber (tick jitter plus transport).", "",
-              "| landmarks | ticks | deadline misses | max tick ms | CPU share | RSS MB (max) | tick jitter: state interval p50 / p99 / max ms | intervals > 20 ms |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| landmarks | ticks | deadline misses | by cause | an empty loop beside it | max tick ms | CPU share | RSS MB (max) | tick jitter: state interval p50 / p99 / max ms | intervals > 20 ms |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
         for r in s:
             si = r["state_interval_ms"]
             L.append(f"| {r['landmarks']} | {r['ticks']} | {r['deadline_misses']} ({fmt(100 * (r['miss_rate'] or 0))}%) | "
+                     f"{causes(r)} | {null_loop(r)} | "
                      f"{fmt(r['max_tick_ms'])} | {100 * r['cpu_share']:.1f}% | {r['rss_mb']['max']:.0f} | "
                      f"{fmt(si['median'])} / {fmt(si['p99'])} / {fmt(si['max'])} | {si['over_20ms']} of {si['count']} |")
+        L += ["", "By cause (service/misses.py): `step` the loop's own step ran past the tick, `gc` a garbage "
+              "collection, `other_threads` the process's other threads ran while the loop waited (the fusion "
+              "worker holding the GIL, or the loop's core taken), `scheduler` the process hardly ran at all (the "
+              "cores went to other processes, or to the virtual machine's host). The empty loop "
+              "(bench/null_loop.py) ticks at 100 Hz beside the service over the same window, doing nothing, and "
+              "counts its misses by the same rule: what this computer alone costs any loop. Service runs with "
+              f"`loop.realtime_priority={res.get('realtime_priority', 0)}` (the empty loop with the same priority)."]
         ok = [r["landmarks"] for r in s if r["miss_rate"] is not None and r["miss_rate"] < 1e-3]
         L += ["", f"Largest map tested at which the loop kept 100 Hz with under 0.1% deadline misses: "
               f"{max(ok) if ok else 'none of those tested'} (sizes tested: {', '.join(str(r['landmarks']) for r in s)})."]
@@ -389,7 +410,8 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
         rs = lr["rss_mb"]
         L += [f"### Memory over a long run ({lr['window_s'] / 60:.1f} min at {lr['landmarks']} landmarks)", "",
               f"RSS {rs['first']:.1f} MB at the start of the window, {rs['last']:.1f} MB at its end, {rs['max']:.1f} MB at most; "
-              f"{lr['ticks']} ticks, {lr['deadline_misses']} deadline misses, max tick {fmt(lr['max_tick_ms'])} ms, CPU share "
+              f"{lr['ticks']} ticks, {lr['deadline_misses']} deadline misses ({causes(lr)}; an empty loop beside it: "
+              f"{null_loop(lr)}), max tick {fmt(lr['max_tick_ms'])} ms, CPU share "
               f"{100 * lr['cpu_share']:.1f}%. `--long-seconds` sets its length (the issue's figure is 10 minutes: "
               "`bench/benchmarks.py --long-seconds 600`).", ""]
         if "bench_rss_long.png" in made:
@@ -424,6 +446,8 @@ def main(argv=None) -> int:
     ap.add_argument("--accuracy-seeds", default="0,1,2")
     ap.add_argument("--accuracy-scenarios", default="webmap,densemap")
     ap.add_argument("--accuracy-initializers", default="", help="comma-separated (default: every one)")
+    ap.add_argument("--realtime-priority", type=int, default=0,
+                    help="loop.realtime_priority of the service runs (SCHED_FIFO; 0: the normal scheduler)")
     ap.add_argument("--skip", default="", help="parts to skip: kernels,service,long,accuracy")
     ap.add_argument("--md", default=str(ROOT / "docs" / "benchmarks.md"))
     ap.add_argument("--json", default=str(ROOT / "docs" / "benchmarks.json"))
@@ -456,7 +480,7 @@ def main(argv=None) -> int:
         skip.add("long")
     sizes = [int(v) for v in args.sizes.split(",")]
     command = " ".join(["bench/benchmarks.py", *(argv if argv is not None else sys.argv[1:])])
-    res: dict = {"machine": machine(), "command": command}
+    res: dict = {"machine": machine(), "command": command, "realtime_priority": args.realtime_priority}
     if args.merge:
         old = json.loads(Path(args.merge).read_text())
         for part, keys in PARTS.items():
@@ -467,6 +491,7 @@ def main(argv=None) -> int:
                 if part in old.get("provenance", {}):
                     res.setdefault("provenance", {})[part] = old["provenance"][part]
     t_start = time.perf_counter()
+    settings = (f"loop.realtime_priority={args.realtime_priority}",)
     res["equivalence"] = pk.equivalence()
     if "kernels" not in skip:
         res["kernels"], res["profile"] = run_kernels(sizes, args.reps, args.filterpy_reps, show)
@@ -475,7 +500,7 @@ def main(argv=None) -> int:
         bar = progress_bar(len(ssz), "service", show)
         res["service"] = []
         for n in ssz:
-            r = sv.run_service(n, args.service_seconds)
+            r = sv.run_service(n, args.service_seconds, settings=settings)
             r.pop("rss_series")
             res["service"].append(r)
             if bar:
@@ -484,13 +509,13 @@ def main(argv=None) -> int:
             bar.close()
         lat = next((r for r in res["service"] if r["landmarks"] == args.latency_landmarks), None)
         if lat is None:
-            lat = sv.run_service(args.latency_landmarks, args.service_seconds)
+            lat = sv.run_service(args.latency_landmarks, args.service_seconds, settings=settings)
             lat.pop("rss_series")
         res["latency"] = {"landmarks": lat["landmarks"], "latency_ms": lat["latency_ms"]}
     if "long" not in skip:
         bar = progress_bar(int(args.long_seconds), "long run", show)
         res["long_run"] = sv.run_service(args.long_landmarks, args.long_seconds, rss_every=1.0,
-                                         progress=(bar.update if bar else None))
+                                         progress=(bar.update if bar else None), settings=settings)
         if bar:
             bar.close()
     if "accuracy" not in skip:

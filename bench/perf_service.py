@@ -11,6 +11,7 @@ first received state whose time includes it.
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -61,7 +62,7 @@ def pct(a, q) -> float | None:
 
 
 def run_service(n: int, seconds: float, warmup: float = 4.0, seed: int = 0, progress=None,
-                rss_every: float = 1.0) -> dict:
+                rss_every: float = 1.0, settings: tuple[str, ...] = ()) -> dict:
     """One service run at ``n`` landmarks: ``warmup`` s, then ``seconds`` s measured."""
     cfg = config.load(env={})
     scene = ps.build(n, seed, config=cfg.filter)
@@ -73,6 +74,8 @@ def run_service(n: int, seconds: float, warmup: float = 4.0, seed: int = 0, prog
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "service", "run", "--listen", ep, "--checkpoint", ck, "--resume",
            "--set", "checkpoint.interval=1000000"]
+    for kv in settings:  # e.g. loop.realtime_priority=10
+        cmd += ["--set", kv]
     svc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
     keys = protocol.Keys()
     states: list[tuple[float, float | None, str]] = []
@@ -124,6 +127,11 @@ def run_service(n: int, seconds: float, warmup: float = 4.0, seed: int = 0, prog
 
         th = threading.Thread(target=feed, daemon=True)
         th.start()
+        # The platform's floor, measured over the same window beside the service.
+        rt = next((kv.split("=", 1)[1] for kv in settings if kv.startswith("loop.realtime_priority=")), "0")
+        null = subprocess.Popen([sys.executable, str(ROOT / "bench" / "null_loop.py"), "--warmup", str(warmup),
+                                 "--seconds", str(seconds), "--realtime-priority", rt],
+                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
         time.sleep(warmup)
         w0 = time.perf_counter()
         c0 = cpu_s(svc.pid)
@@ -138,6 +146,12 @@ def run_service(n: int, seconds: float, warmup: float = 4.0, seed: int = 0, prog
             time.sleep(0.05)
         w1 = time.perf_counter()
         c1 = cpu_s(svc.pid)
+        try:
+            null_out, _ = null.communicate(timeout=30)
+            null_loop = json.loads(null_out.strip().splitlines()[-1])
+        except (subprocess.TimeoutExpired, ValueError, IndexError) as e:
+            null.kill()
+            null_loop = {"error": f"{type(e).__name__}: {e}"}
         time.sleep(1.5)  # the last diagnostics
         rss.append((time.perf_counter() - w0, rss_mb(svc.pid)))
     finally:
@@ -161,6 +175,9 @@ def run_service(n: int, seconds: float, warmup: float = 4.0, seed: int = 0, prog
     first, last = (window[0]["loop"], window[-1]["loop"]) if len(window) >= 2 else ({}, {})
     ticks = last.get("ticks", 0) - first.get("ticks", 0)
     misses = last.get("deadline_misses", 0) - first.get("deadline_misses", 0)
+    by0 = first.get("misses", {}).get("by_cause", {})
+    by1 = last.get("misses", {}).get("by_cause", {})
+    miss_causes = {k: v - by0.get(k, 0) for k, v in by1.items()}
     recv = np.array([s[0] for s in states])
     st_t = np.array([np.nan if s[1] is None else s[1] for s in states])
     in_window = (recv >= w0) & (recv <= w1)
@@ -183,6 +200,10 @@ def run_service(n: int, seconds: float, warmup: float = 4.0, seed: int = 0, prog
         "window_s": round(w1 - w0, 2),
         "ticks": ticks,
         "deadline_misses": misses,
+        "miss_causes": miss_causes,  # service/misses.py: what held the loop
+        "latest_misses": [m for m in last.get("misses", {}).get("latest", []) if m.get("at", w0) >= w0],
+        "null_loop": null_loop,  # bench/null_loop.py: an empty loop's misses in the same window
+        "gc": last.get("gc"),
         "miss_rate": misses / ticks if ticks else None,
         "max_tick_ms": last.get("max_tick_ms"),
         "loop_rate_hz": ticks / (w1 - w0) if ticks else None,

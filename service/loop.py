@@ -26,6 +26,7 @@ from .config import ServiceConfig
 from .engine import Engine, RateLimitedLog
 from .health import Flag
 from .inputs import Inputs
+from .misses import GcPauses, MissLog, clear_realtime, set_realtime, settle_heap, unsettle_heap
 from .outputs import Outputs
 from .recording import Recorder
 from .sensors import Registry
@@ -78,6 +79,9 @@ class Service:
         self.inputs_held_for_fusion = 0  # steps that left inputs in the inbox: the job queue was full
         self.tick_faults = 0
         self.backlog = 0
+        self.gc_pauses = GcPauses()
+        self.misses = MissLog(self.gc_pauses)
+        self._did: list[str] = []  # what the current step did, for the miss log
         self._dropped_seen = 0
         self._t_start = time.monotonic()
         self._period = 1.0 / lp["rate_hz"]
@@ -91,10 +95,13 @@ class Service:
         self._state_since_tick = False
         self._inside_due = False  # a step could not enter: the next one tries again
         self._switch_interval: float | None = None
+        self._realtime_priority = lp["realtime_priority"]
+        self.realtime = "off"
         self._tick_log = RateLimitedLog(lp["log_interval"])
 
     # --- the parts -----------------------------------------------------------------------------
     async def __aenter__(self) -> "Service":
+        self.gc_pauses.install()
         if self.worker is not None:
             # The GIL passes between threads every switch interval (5 ms by default): a loop
             # woken by an input while the worker runs Python would wait that long to publish.
@@ -151,6 +158,7 @@ class Service:
         what reads the estimator (status records, map, diagnostics, queries, its health)
         waits until the loop is in, between two jobs."""
         self.steps += 1
+        self._did = ["tick" if tick else "input"]
         eng = self.engine
         latest = eng.fusion.latest_imu_t
         self._take_inputs(now)
@@ -170,6 +178,7 @@ class Service:
                 self._inside_due = True
                 if tick and not self._state_since_tick:
                     self.states_while_fusing += 1
+                    self._did.append("anchor_state")
                     self._publish_state(now)  # from the last fused anchor
         if tick:
             self._state_since_tick = False
@@ -229,9 +238,11 @@ class Service:
         # never holds back the others (a failing map once stopped diagnostics and checkpoints).
         if now >= self._next_map:
             self._next_map = now + self._map_period
+            self._did.append("map")
             self._guarded("map", lambda: outputs.publish("map", eng.map_message()))
         if now >= self._next_diag:
             self._next_diag = now + self._diag_period
+            self._did.append("diagnostics")
             self._guarded("diagnostics", lambda: outputs.publish(
                 "diagnostics", eng.diagnostics(self.loop_stats(), self.input_stats(), now)))
         self._guarded("queries", outputs.answer_queries)
@@ -258,6 +269,9 @@ class Service:
             "ticks": self.ticks,
             "steps": self.steps,
             "deadline_misses": self.deadline_misses,
+            "misses": self.misses.stats(),
+            "realtime": self.realtime,
+            "gc": self.gc_pauses.stats(),
             "states": self.states_published,
             "states_while_fusing": self.states_while_fusing,
             "inputs_held_for_fusion": self.inputs_held_for_fusion,
@@ -292,6 +306,11 @@ class Service:
         if self._state_on_motion and self.inputs is not None:
             self.inputs.inbox.on_put = notify
         period = self._period
+        settle_heap()
+        self.realtime = set_realtime(self._realtime_priority)
+        if self.realtime.startswith("refused"):
+            log.warning("loop.realtime_priority=%d %s: the loop runs under the normal scheduler",
+                        self._realtime_priority, self.realtime)
         self._t_start = time.monotonic()
         self._next_map = self._next_diag = 0.0
         next_tick = loop.time()
@@ -319,14 +338,19 @@ class Service:
                     # Late by more than a whole period: count it and start afresh from now,
                     # rather than firing a burst of catch-up ticks.
                     self.deadline_misses += 1
+                    self.misses.miss(now - next_tick, period, self.worker is not None and self.worker.busy)
                     next_tick = now
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 self._guarded("tick", lambda: self.step(time.monotonic(), tick))  # a bug never ends the process
+                self.misses.step_done(t0, c0, "+".join(self._did))
                 if tick:
                     self.max_tick_s = max(self.max_tick_s, time.perf_counter() - t0)
                     self.ticks += 1
                     next_tick += period
         finally:
+            unsettle_heap()
+            if self.realtime.startswith("fifo"):
+                clear_realtime()
             if self.inputs is not None:
                 self.inputs.inbox.on_put = None
             for f in (stopping, woken):
@@ -358,6 +382,7 @@ class Service:
                     log.error("final checkpoint: %s: %s", type(e).__name__, e)
 
     def _close(self) -> None:
+        self.gc_pauses.remove()
         if self.worker is not None:
             self.worker.close()
             if self._switch_interval is not None:

@@ -97,6 +97,11 @@ class FusionWorker:
             return self._cv.wait_for(lambda: not self._jobs and not self._busy, timeout)
 
     @property
+    def busy(self) -> bool:
+        """A job is running (read without the lock: for the loop's miss log only)."""
+        return self._busy
+
+    @property
     def pending(self) -> int:
         return len(self._jobs)
 
