@@ -117,7 +117,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "max_landmarks": (_F.max_landmarks, "", "map size the state is preallocated for"),
         "max_clones": (_F.max_clones, "", "pose clones held by a delayed initializer at once"),
         "max_dt": (_F.max_dt, "s", "longest IMU interval integrated in one step"),
-        "jacobians": (_F.jacobians, "", "fej (first-estimates) or standard"),
+        "jacobians": (_F.jacobians, "", "fej (first-estimates), standard, or oc (observability-constrained: latest estimates, blind to the unobservable rotation)"),
         "motion": ("imu", "", "the propagation input: a registered motion source (imu, or odometry for a wheeled robot without an IMU; service/sensors.py)"),
         "sigma_range": (range_update.SIGMA_RANGE, "m", "noise of a range beside a bearing ([id, bearing, range] in a frame)"),
         "x0": (list(_F.x0), "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..samples import SampleError
-from . import bearing
+from . import bearing, observability
 from .angles import wrap
 from .bearing_update import BearingUpdate
 from .initializers.base import InitRecord, Initializer, Pending
@@ -29,6 +29,10 @@ from .vehicle import N_VEHICLE, POSE
 
 #: Frame time and filter time must agree to this (s): the sequencer predicts to the frame time.
 TIME_TOLERANCE = 1e-9
+
+
+#: The filter's linearization choices (``FilterConfig.jacobians``).
+JACOBIANS = ("fej", "standard", "oc")
 
 
 class TimeError(ValueError):
@@ -51,7 +55,10 @@ class FilterConfig:
     P0_sigma: tuple[float, ...] = (math.radians(0.1), 0.01, 0.01, 0.01, 0.01)  # same units
     #: "fej": first-estimates Jacobians (landmarks and clones at their first estimate, the
     #: vehicle at its prior), which keep the unobservable global heading unobservable;
-    #: "standard": every Jacobian at the latest estimate, the textbook EKF.
+    #: "standard": every Jacobian at the latest estimate, the textbook EKF; "oc":
+    #: observability-constrained, bearing Jacobians at the latest estimate with their component
+    #: along the unobservable directions (taken at the first estimates) removed
+    #: (``observability``), the rest as with "fej".
     jacobians: str = "fej"
 
     def validate(self) -> None:
@@ -71,8 +78,8 @@ class FilterConfig:
             raise ValueError("imu_density needs 3 values, x0 and P0_sigma 5")
         if not np.all(np.isfinite(self.x0)):
             raise ValueError("x0: must be finite")
-        if self.jacobians not in ("fej", "standard"):
-            raise ValueError(f"jacobians: must be 'fej' or 'standard', got {self.jacobians!r}")
+        if self.jacobians not in JACOBIANS:
+            raise ValueError(f"jacobians: must be one of {', '.join(JACOBIANS)}, got {self.jacobians!r}")
         if int(self.max_landmarks) < 1 or int(self.max_clones) < 0:
             raise ValueError("max_landmarks must be >= 1 and max_clones >= 0")
 
@@ -107,7 +114,9 @@ class EkfSlam:
         self.landmarks: dict[int, tuple] = {}  # source id -> state key
         self.init_log: list[InitRecord] = []
         self.counters: Counter[str] = Counter()
-        self.fej = config.jacobians == "fej"
+        # "oc" linearizes like FEJ (prior, first estimates) except for the bearing Jacobians.
+        self.fej = config.jacobians in ("fej", "oc")
+        self.oc = config.jacobians == "oc"
         self._prior_xv: np.ndarray | None = None  # vehicle before the last update (FEJ)
 
     # --- prediction ----------------------------------------------------------------------------
@@ -227,14 +236,19 @@ class EkfSlam:
     def bearing_row(self, source_id, kind, z, pan, R, clone_key, lm_key) -> Row:
         """The linearized bearing of landmark ``lm_key`` seen from the vehicle (``clone_key``
         None) or from a pose clone. The innovation is at the latest estimate; with FEJ the
-        Jacobian is at the first estimates (the prior for the vehicle)."""
+        Jacobian is at the first estimates (the prior for the vehicle); with "oc" at the latest
+        estimate, constrained to be blind to the world's rotation about the first estimates."""
         st = self.state
         pose_idx, pose, pose_lin = self._bearing_pose(clone_key)
         lm_off = st.block(lm_key).offset
         lm = st.mean(lm_key)
         z_hat = bearing.predict(pose, lm, pan, jacobians=False)
         lm_lin = st.first_estimate(lm_key) if self.fej else lm
-        _, Z_pose, Z_l = bearing.predict(pose_lin, lm_lin, pan)
+        if self.oc:
+            _, Z_pose, Z_l = bearing.predict(pose, lm, pan)
+            Z_pose, Z_l = (a[0] for a in observability.constrain(Z_pose, Z_l, pose_lin, lm_lin))
+        else:
+            _, Z_pose, Z_l = bearing.predict(pose_lin, lm_lin, pan)
         idx = np.array([*pose_idx, lm_off, lm_off + 1])
         return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
 
@@ -245,8 +259,12 @@ class EkfSlam:
         will use for it (with FEJ the pose's first estimate or prior, and ``point``), and the
         innovation at the latest pose."""
         pose_idx, pose, pose_lin = self._bearing_pose(clone_key)
-        z_hat = bearing.predict(pose, point, pan, jacobians=False)
-        _, Z_pose, Z_l = bearing.predict(pose_lin, point, pan)
+        if self.oc:
+            z_hat, Z_pose, Z_l = bearing.predict(pose, point, pan)
+            Z_pose, Z_l = (a[0] for a in observability.constrain(Z_pose, Z_l, pose_lin, point))
+        else:
+            z_hat = bearing.predict(pose, point, pan, jacobians=False)
+            _, Z_pose, Z_l = bearing.predict(pose_lin, point, pan)
         return np.array(pose_idx), Z_pose, Z_l, wrap(z - z_hat)
 
     def _bearing_pose(self, clone_key):
@@ -305,8 +323,14 @@ class EkfSlam:
                 lin_list.append(st.first_estimate(c) if self.fej else x[o : o + 3])
         pose_idx = np.array(idx_list, dtype=np.intp).reshape(k, 3)
         pans = np.asarray(pans, dtype=float)
-        z_hat = bearing.predict_many(x[pose_idx], np.broadcast_to(lm, (k, 2)), pans, jacobians=False)
-        Z_pose, Z_l = bearing.jacobians_many(np.array(lin_list).reshape(k, 3), np.broadcast_to(lm_lin, (k, 2)))
+        poses = x[pose_idx]
+        z_hat = bearing.predict_many(poses, np.broadcast_to(lm, (k, 2)), pans, jacobians=False)
+        pose_lin = np.array(lin_list).reshape(k, 3)
+        if self.oc:
+            Z_pose, Z_l = bearing.jacobians_many(poses, np.broadcast_to(lm, (k, 2)))
+            Z_pose, Z_l = observability.constrain(Z_pose, Z_l, pose_lin, np.broadcast_to(lm_lin, (k, 2)))
+        else:
+            Z_pose, Z_l = bearing.jacobians_many(pose_lin, np.broadcast_to(lm_lin, (k, 2)))
         return pose_idx, Z_pose, Z_l, wrap(np.asarray(zs, dtype=float) - z_hat)
 
     def vehicle_linearization_point(self) -> np.ndarray:

@@ -44,7 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--jacobians",
         default="fej,standard",
-        help="filter variants: fej (first-estimates Jacobians), standard (textbook EKF), or both",
+        help="filter variants, comma-separated: fej (first-estimates Jacobians), standard (textbook EKF), "
+        "oc (observability-constrained)",
     )
     p.add_argument("--no-batch", action="store_true", help="skip the references (full smoother, causal optimum)")
     p.add_argument(
@@ -92,10 +93,12 @@ def main(args: argparse.Namespace, command: str) -> int:
             make_initializer(name, **params)
         except ValueError as e:
             raise SystemExit(f"--initializers {variant!r}: {e}") from None
+    from service.estimator.filter import JACOBIANS
+
     modes = [m for m in args.jacobians.split(",") if m]
     for m in modes:
-        if m not in ("fej", "standard"):
-            raise SystemExit(f"unknown --jacobians {m!r}: choose fej, standard")
+        if m not in JACOBIANS:
+            raise SystemExit(f"unknown --jacobians {m!r}: choose {', '.join(JACOBIANS)}")
     variants = tuple(n if m == "fej" else f"{n}@{m}" for m in modes for n in inits)
     specs = [s.partition(":") for s in (list_scenarios() if args.scenarios == "all" else args.scenarios.split(",")) if s]
     try:
@@ -153,8 +156,9 @@ def main(args: argparse.Namespace, command: str) -> int:
         fig_dir.mkdir(parents=True, exist_ok=True)
     for s in scenarios:
         for m in modes:
-            names = [v for v in variants if (("@" in v) == (m != "fej"))]
-            label = "first-estimates Jacobians" if m == "fej" else "standard EKF Jacobians"
+            names = [v for v in variants if split_variant(v)[1] == m]
+            label = {"fej": "first-estimates Jacobians", "standard": "standard EKF Jacobians",
+                     "oc": "observability-constrained Jacobians"}[m]
             parts.append(markdown_table(s, report[s], names, label))
         parts.append(references_text(s, report[s]))
         parts.append(paired_table(s, report[s]))
