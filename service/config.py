@@ -118,6 +118,8 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "max_clones": (_F.max_clones, "", "pose clones held by a delayed initializer at once"),
         "max_dt": (_F.max_dt, "s", "longest IMU interval integrated in one step"),
         "jacobians": (_F.jacobians, "", "fej (first-estimates), standard, or oc (observability-constrained: latest estimates, blind to the unobservable rotation)"),
+        "iterations": (_F.iterations, "", "re-linearizations of a frame's bearing mean when its EKF step is far from linear (0: the plain EKF step)"),
+        "iteration_threshold": (_F.iteration_threshold, "sigma", "iterate a frame when re-linearizing moves a predicted bearing by more than this"),
         "motion": ("imu", "", "the propagation input: a registered motion source (imu, or odometry for a wheeled robot without an IMU; service/sensors.py)"),
         "sigma_range": (range_update.SIGMA_RANGE, "m", "noise of a range beside a bearing ([id, bearing, range] in a frame)"),
         "x0": (list(_F.x0), "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),
@@ -352,6 +354,8 @@ class ServiceConfig:
                 x0=tuple(f["x0"]),
                 P0_sigma=tuple(f["sigma0"]),
                 jacobians=f["jacobians"],
+                iterations=f["iterations"],
+                iteration_threshold=f["iteration_threshold"],
             )
             fc.validate()
         except (ValueError, TypeError) as e:

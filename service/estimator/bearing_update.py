@@ -37,7 +37,7 @@ class BearingUpdate:
             rows.append(filt.bearing_row(lid, "landmark", z, frame.pan, R, None, key))
             if lid in ranges:
                 rows.append(range_update.range_row(filt, lid, ranges[lid], key, self.sigma_range**2))
-        statuses = filt.fuse(rows)
+        statuses = filt.fuse(rows, iterate=True)
         if ranges:
             left = []
             for lid, z in unmapped:

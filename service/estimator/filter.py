@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..samples import SampleError
-from . import bearing, observability
+from . import bearing, iterated, observability
 from .angles import wrap
 from .bearing_update import BearingUpdate
 from .initializers.base import InitRecord, Initializer, Pending
@@ -60,6 +60,12 @@ class FilterConfig:
     #: along the unobservable directions (taken at the first estimates) removed
     #: (``observability``), the rest as with "fej".
     jacobians: str = "fej"
+    #: Re-linearizations of a frame's mean (``iterated``: the Gauss-Newton solution of the
+    #: frame's bearings) when its EKF step is far from linear; 0: the plain EKF step.
+    iterations: int = 0
+    #: Bearing sigmas: a frame is iterated when the first re-linearized step moves a predicted
+    #: bearing by more than this.
+    iteration_threshold: float = 0.3
 
     def validate(self) -> None:
         def positive(name, seq):
@@ -80,6 +86,9 @@ class FilterConfig:
             raise ValueError("x0: must be finite")
         if self.jacobians not in JACOBIANS:
             raise ValueError(f"jacobians: must be one of {', '.join(JACOBIANS)}, got {self.jacobians!r}")
+        if not (isinstance(self.iterations, int) and 0 <= self.iterations <= 50):
+            raise ValueError(f"iterations: must be an integer in [0, 50], got {self.iterations!r}")
+        positive("iteration_threshold", [self.iteration_threshold])
         if int(self.max_landmarks) < 1 or int(self.max_clones) < 0:
             raise ValueError("max_landmarks must be >= 1 and max_clones >= 0")
 
@@ -344,11 +353,23 @@ class EkfSlam:
         src = self._prior_xv if self.fej and self._prior_xv is not None else self.state.x
         return src[list(POSE)].copy()
 
-    def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
-        statuses = fuse(self.state, rows, self.config.gate, math.nan if self.t is None else self.t)
+    def fuse(self, rows: list[Row], iterate: bool = False) -> list[MeasurementStatus]:
+        """Gate and fuse ``rows`` at once. ``iterate``: the rows are bearings of mapped landmarks
+        (and ranges), whose mean may be iterated (``FilterConfig.iterations``)."""
+        refine = self._refine if iterate and self.config.iterations > 0 else None
+        statuses = fuse(self.state, rows, self.config.gate, math.nan if self.t is None else self.t, refine)
         for s in statuses:
             self.counters["fused" if s.fused else f"rejected_{s.reason}"] += 1
         return statuses
+
+    def _refine(self, cols, Pc, H, nu, R, rows, dx):
+        problem = iterated.FrameProblem(self.state.x.copy(), cols, Pc, H, nu, R,
+                                        [r.kind for r in rows], [r.idx for r in rows])
+        dx, steps = iterated.refine(problem, dx, self.config.iterations, self.config.iteration_threshold)
+        if steps:
+            self.counters["frames_iterated"] += 1
+            self.counters["iterations"] += steps
+        return dx
 
     # --- map -----------------------------------------------------------------------------------
     def insert_landmark(self, source_id: int, mean, cov) -> None:

@@ -9,6 +9,7 @@ stores, so a frame costs O(n^2 m), never O(n^3), and touches half the covariance
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.linalg.lapack import dtrtrs
@@ -43,7 +44,13 @@ class MeasurementStatus:
     reason: str  # "fused", "gate", or why not
 
 
-def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[MeasurementStatus]:
+#: ``refine(cols, P[:, cols], H, nu, R, rows, dx) -> dx``: a better mean correction than the EKF
+#: step ``dx`` of the accepted rows (``iterated.refine``); the covariance change is the step's.
+MeanRefiner = Callable[..., np.ndarray]
+
+
+def fuse(state: State, rows: list[Row], gate: float, t: float,
+         refine: MeanRefiner | None = None) -> list[MeasurementStatus]:
     """Gate and fuse ``rows`` jointly; the state is changed only if every check has passed."""
     if not rows:
         return []
@@ -62,7 +69,8 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     # of its call overhead.
     H = np.bincount(row_of * cols.size + where, weights=np.concatenate([r.H for r in rows]),
                     minlength=m * cols.size).reshape(m, cols.size)
-    PHt = state.columns(cols) @ H.T  # (n, m)
+    Pc = state.columns(cols)
+    PHt = Pc @ H.T  # (n, m)
     S = H @ PHt[cols, :]
     S.flat[:: m + 1] += np.array([r.R for r in rows])
     var = S.diagonal().copy()
@@ -80,7 +88,7 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     if a.size == 0:
         return statuses
     if a.size < m:  # keep the accepted rows only
-        S, PHt, nu = S[np.ix_(a, a)], PHt[:, a], nu[a]
+        S, PHt, nu, H = S[np.ix_(a, a)], PHt[:, a], nu[a], H[a]
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
@@ -88,6 +96,9 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     # K = PHt S^-1 = W L^-1, so K PHt^T = W W^T and K nu = W (L^-1 nu).
     W = _solve_lower(L, PHt.T).T  # (n, m_a)
     dx = W @ _solve_lower(L, nu)
+    if refine is not None:
+        kept = [rows[i] for i in a.tolist()]
+        dx = refine(cols, Pc, H, nu, np.array([r.R for r in kept]), kept, dx)
     if not (np.isfinite(W).all() and np.isfinite(dx).all()):
         raise StateError("non-finite Kalman gain")
     assert W.shape[0] == n

@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--jacobians",
         default="fej,standard",
         help="filter variants, comma-separated: fej (first-estimates Jacobians), standard (textbook EKF), "
-        "oc (observability-constrained)",
+        "oc (observability-constrained); filter keys after &, e.g. fej&iterations=4",
     )
     p.add_argument("--no-batch", action="store_true", help="skip the references (full smoother, causal optimum)")
     p.add_argument(
@@ -93,12 +93,20 @@ def main(args: argparse.Namespace, command: str) -> int:
             make_initializer(name, **params)
         except ValueError as e:
             raise SystemExit(f"--initializers {variant!r}: {e}") from None
-    from service.estimator.filter import JACOBIANS
+    import dataclasses
+
+    from service.estimator.filter import JACOBIANS, FilterConfig
+
+    from .runner import split_mode
 
     modes = [m for m in args.jacobians.split(",") if m]
     for m in modes:
-        if m not in JACOBIANS:
-            raise SystemExit(f"unknown --jacobians {m!r}: choose {', '.join(JACOBIANS)}")
+        try:
+            jacobians, overrides = split_mode(m)
+            dataclasses.replace(FilterConfig(), jacobians=jacobians, **overrides).validate()
+        except (ValueError, TypeError) as e:
+            raise SystemExit(f"--jacobians {m!r}: {e} (choose {', '.join(JACOBIANS)}, "
+                             "with filter keys as &key=value)") from None
     variants = tuple(n if m == "fej" else f"{n}@{m}" for m in modes for n in inits)
     specs = [s.partition(":") for s in (list_scenarios() if args.scenarios == "all" else args.scenarios.split(",")) if s]
     try:
@@ -158,7 +166,7 @@ def main(args: argparse.Namespace, command: str) -> int:
         for m in modes:
             names = [v for v in variants if split_variant(v)[1] == m]
             label = {"fej": "first-estimates Jacobians", "standard": "standard EKF Jacobians",
-                     "oc": "observability-constrained Jacobians"}[m]
+                     "oc": "observability-constrained Jacobians"}.get(m, f"filter {m}")
             parts.append(markdown_table(s, report[s], names, label))
         parts.append(references_text(s, report[s]))
         parts.append(paired_table(s, report[s]))

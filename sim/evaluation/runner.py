@@ -427,6 +427,24 @@ def split_variant(variant: str) -> tuple[str, str, dict]:
     return name, mode or "fej", params
 
 
+def split_mode(mode: str) -> tuple[str, dict]:
+    """A variant's filter part: ``"fej"`` -> (fej, {}); ``"oc&iterations=4"`` -> (oc,
+    {"iterations": 4}): filter configuration keys as ``&key=value`` (Python literals)."""
+    import ast
+
+    jacobians, *items = mode.split("&")
+    overrides: dict = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"filter variant {mode!r}: expected &key=value, got {item!r}")
+        try:
+            overrides[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            overrides[key] = value
+    return jacobians, overrides
+
+
 def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_series: bool = True,
                  causal_spacing: float | None = CAUSAL_SPACING):
     """All filters (and the references) on one simulated run: ``(metrics by variant, batch)``.
@@ -441,7 +459,8 @@ def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_ser
     traces = {}
     for variant in initializers:
         name, mode, params = split_variant(variant)
-        traces[variant] = run_filter(run, name, params, jacobians=mode)
+        jacobians, overrides = split_mode(mode)
+        traces[variant] = run_filter(run, name, params, jacobians=jacobians, **overrides)
     seen = sightings_by_landmark(run)
     out = {name: metrics(run, tr, seen) for name, tr in traces.items()}
     batch_metrics = None

@@ -121,3 +121,94 @@ def test_jacobians_key_accepts_oc_and_rejects_unknown():
     FilterConfig(jacobians="oc").validate()
     with pytest.raises(ValueError, match="jacobians"):
         dataclasses.replace(FilterConfig(), jacobians="ocx").validate()
+
+
+# --- the iterated mean update (filter.iterations) ---------------------------------------------
+
+def loop_closure_filter(iterations, jacobians="fej"):
+    """A vehicle far off its map (a loop closing): two landmarks known well, the vehicle's
+    position uncertain by metres, bearings that pull it back."""
+    from scipy.linalg import block_diag
+
+    cfg = FilterConfig(x0=(0.3, 1.0, 0.0, 4.0, -3.0), P0_sigma=(0.05, 0.1, 0.1, 3.0, 3.0), gate=1e9,
+                       jacobians=jacobians, iterations=iterations, iteration_threshold=1e-6)
+    filt = EkfSlam(cfg, make_initializer("constrained"), t0=0.0)
+    rng = np.random.default_rng(3)  # the same map for every filter built here
+    truth_pose = np.array([0.25, 0.0, 0.0])
+    lms = {1: np.array([6.0, 3.0]), 2: np.array([2.0, -5.0]), 3: np.array([-4.0, 4.0])}
+    for lid, lm in lms.items():
+        filt.insert_landmark(lid, lm + rng.normal(0, 0.05, 2), np.eye(2) * 0.01)
+    obs = tuple((lid, bearing.predict(truth_pose, lm, 0.1, False)) for lid, lm in lms.items())
+    return filt, BearingFrame(0.0, 0.1, obs), block_diag
+
+
+def frame_solution(filt, frame):
+    """The minimizer of the frame's problem (prior + bearings), by scipy, from the prior."""
+    from scipy.optimize import least_squares
+
+    x0, P = filt.state.x.copy(), filt.state.P
+    L_inv = np.linalg.inv(np.linalg.cholesky(P))
+    sigma = filt.config.sigma_bearing
+    keys = {lid: filt.state.block(("lm", lid)).offset for lid, _ in frame.obs}
+
+    def residuals(x):
+        r = [L_inv @ (x - x0)]
+        for lid, z in frame.obs:
+            o = keys[lid]
+            r.append([wrap(z - bearing.predict(x[[0, 3, 4]], x[o:o + 2], frame.pan, False)) / sigma])
+        return np.concatenate([np.ravel(a) for a in r])
+
+    return least_squares(residuals, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+
+
+from service.samples import BearingFrame  # noqa: E402
+from service.estimator.angles import wrap  # noqa: E402
+
+
+def test_iterated_update_converges_to_the_gauss_newton_solution_of_the_frame():
+    filt, frame, _ = loop_closure_filter(iterations=20)
+    filt._prior_xv = filt.state.x[:5].copy()
+    expected = frame_solution(filt, frame)
+    plain, _, _ = loop_closure_filter(iterations=0)
+    plain.update(frame)
+    filt.update(frame)
+    assert filt.counters["frames_iterated"] == 1 and filt.counters["iterations"] > 1
+    np.testing.assert_allclose(filt.state.x, expected, atol=1e-7)
+    # The single EKF step is measurably elsewhere: the test can tell the two apart.
+    assert np.abs(plain.state.x - expected).max() > 100 * np.abs(filt.state.x - expected).max()
+    # Only the mean is iterated: the covariance is the EKF step's.
+    np.testing.assert_allclose(filt.state.P, plain.state.P, atol=1e-14)
+
+
+def test_iterated_update_keeps_a_nearly_linear_step():
+    filt, frame, _ = loop_closure_filter(iterations=20)
+    filt.config = dataclasses.replace(filt.config, iteration_threshold=1e3)
+    plain, _, _ = loop_closure_filter(iterations=0)
+    filt.update(frame)
+    plain.update(frame)
+    assert filt.counters["frames_iterated"] == 0
+    np.testing.assert_array_equal(filt.state.x, plain.state.x)
+
+
+def test_iterated_update_is_rolled_back_with_its_frame(monkeypatch):
+    from service.estimator.state import StateError
+
+    filt, frame, _ = loop_closure_filter(iterations=20)
+    x, P = filt.state.x.copy(), filt.state.P
+
+    def unhealthy():
+        raise StateError("injected after the iterated correction")
+
+    monkeypatch.setattr(filt.state, "check_health", unhealthy)
+    with pytest.raises(StateError, match="rolled back"):
+        filt.update(frame)
+    np.testing.assert_array_equal(filt.state.x, x)
+    np.testing.assert_array_equal(filt.state.P, P)
+    assert filt.counters["frames_iterated"] == 0
+
+
+def test_iterations_key_is_validated():
+    with pytest.raises(ValueError, match="iterations"):
+        FilterConfig(iterations=-1).validate()
+    with pytest.raises(ValueError, match="iteration_threshold"):
+        FilterConfig(iteration_threshold=0.0).validate()

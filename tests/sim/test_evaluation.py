@@ -144,3 +144,14 @@ def test_the_code_digest_follows_the_estimator_source(tmp_path, monkeypatch):
         assert mc.code_digest() != before
     finally:
         mc.code_digest.cache_clear()
+
+
+def test_a_variant_carries_filter_keys_after_its_jacobians():
+    from sim.evaluation.runner import split_mode, split_variant
+
+    name, mode, params = split_variant("constrained+rel_sigma_max=0.04@oc&iterations=5&iteration_threshold=0.5")
+    assert (name, params) == ("constrained", {"rel_sigma_max": 0.04})
+    assert split_mode(mode) == ("oc", {"iterations": 5, "iteration_threshold": 0.5})
+    assert split_mode("fej") == ("fej", {})
+    with pytest.raises(ValueError, match="&key=value"):
+        split_mode("fej&iterations")
