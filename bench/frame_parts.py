@@ -36,7 +36,7 @@ PARTS = [
     (filter_mod.EkfSlam, "bearing_row", "bearing rows"),
     (filter_mod.EkfSlam, "fuse", "fuse"),
     (state_mod.State, "columns", "  P[:, cols]"),
-    (state_mod.State, "apply_correction", "  the downdate"),
+    (state_mod.State, "apply_correction", "  the correction (x; the downdate deferred)"),
     (delayed.DelayedInitializer, "process", "initializer"),
     (delayed.DelayedInitializer, "_pairs", "  pairs scored"),
     (delayed.DelayedInitializer, "_ray_solution", "  the rays' least-squares point"),
@@ -45,6 +45,7 @@ PARTS = [
     (state_mod.State, "augment", "  new landmark (augment)"),
     (state_mod.State, "remove_many", "  clones removed"),
     (state_mod.State, "check_health", "health check"),
+    (state_mod.State, "_settle", "  the downdate (deferred, once per frame)"),
 ]
 
 

@@ -20,6 +20,14 @@ asymmetric by rounding (``F P F^T`` after a prediction), as the arithmetic alway
 rest is exactly symmetric. Readers get symmetric values: ``P`` (a full copy), ``columns``,
 ``sub_cov``, ``cov``.
 
+A correction's covariance change ``P -= W W^T`` is deferred until something reads what it
+would change (``_settle``): the readers a frame's initializer uses (``columns``, ``sub_cov``,
+``cov``) subtract ``W W^T`` from the few elements they return, ``augment`` carries ``W``'s rows
+to the new block, and a later correction appends its ``W``. The frame that initializes a
+landmark (its mapped bearings, then the landmark's rays) thus rewrites the covariance once, with
+``[W1 W2]``, instead of twice: at 500-1000 landmarks the rank-25 pass costs about 1.15-1.2x
+the rank-10 one (bench/benchmarks-notes.md). The results differ from two passes by rounding.
+
 Transactions (``begin``/``commit``/``rollback``) make an update all-or-nothing without copying the
 covariance: the first O(n^2) rewrite inside a transaction (a correction, a removal) writes its
 result into a second buffer, so the one it read stays intact as the rollback point; smaller
@@ -178,6 +186,8 @@ class State:
         self._blocks: dict[Hashable, Block] = {}
         self._first: dict[Hashable, np.ndarray] = {}
         self._phi: np.ndarray | None = None
+        #: The deferred covariance change: P is ``stored - W W^T`` (n x m); never with a pending Phi.
+        self._pending: np.ndarray | None = None
 
     # --- views -------------------------------------------------------------------------------
     @property
@@ -194,6 +204,7 @@ class State:
     def covariance(self, out: np.ndarray | None = None) -> np.ndarray:
         """The covariance as it stands (no pending prediction applied), written into ``out``
         (n x n) or a new array."""
+        self._settle()
         n = self.n
         out = np.empty((n, n)) if out is None else out
         for r0, r1 in lower_blocks(n):
@@ -210,6 +221,9 @@ class State:
         for k, c in enumerate(cols.tolist()):
             if c > N_VEHICLE:
                 out[N_VEHICLE:c, k] = self._P[c, N_VEHICLE:c]
+        W = self._pending
+        if W is not None:
+            out -= W @ W[cols].T
         return out
 
     def _rows(self, idx: np.ndarray) -> np.ndarray:
@@ -224,11 +238,16 @@ class State:
     def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
         """Covariance elements at index arrays ``I``, ``J`` (broadcast), from the storage."""
         row = np.where(I < N_VEHICLE, I, np.maximum(I, J))
-        return self._P[row, I + J - row]
+        out = self._P[row, I + J - row]
+        W = self._pending
+        if W is not None:
+            out -= (W[I] * W[J]).sum(axis=-1)
+        return out
 
     @property
     def P_vehicle(self) -> np.ndarray:
         """The vehicle block alone: always current, no flush needed."""
+        self._settle()
         return self._P[:N_VEHICLE, :N_VEHICLE]
 
     def block(self, key: Hashable) -> Block:
@@ -260,6 +279,9 @@ class State:
         c = self._P[o : o + k, o : o + k].copy()
         for i in range(k - 1):  # a few elements: cheaper than any vectorized mirror
             c[i, i + 1 :] = c[i + 1 :, i]
+        if self._pending is not None:
+            Wb = self._pending[o : o + k]
+            c -= Wb @ Wb.T
         return c
 
     def means_covs(self, keys) -> tuple[np.ndarray, np.ndarray]:
@@ -290,6 +312,7 @@ class State:
     # --- prediction --------------------------------------------------------------------------
     def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:
         """``P_vv <- F P_vv F^T + Q``; the cross block waits in ``Phi``."""
+        self._settle()
         self._journal_vehicle()
         Pvv = self._P[:N_VEHICLE, :N_VEHICLE]
         Pvv[...] = F_x @ Pvv @ F_x.T + Q
@@ -327,7 +350,7 @@ class State:
         self.flush()
         n = self.n
         idx = np.asarray(idx, dtype=np.intp)
-        cross = G_x @ self._rows(idx)  # (size, n)
+        cross = G_x @ self._rows(idx)  # (size, n), of the stored covariance
         new = cross[:, idx] @ G_x.T
         if noise_cov is not None:
             new = new + noise_cov
@@ -335,6 +358,8 @@ class State:
         self._P[o : o + size, :n] = cross
         self._P[:N_VEHICLE, o : o + size] = cross[:, :N_VEHICLE].T
         self._P[o : o + size, o : o + size] = 0.5 * (new + new.T)
+        if self._pending is not None:  # the deferred change reaches the new rows through W's
+            self._pending = np.concatenate([self._pending, G_x @ self._pending[idx]])
         self._x[o : o + size] = mean
         self.n = n + size
         blk = Block(o, size)
@@ -352,6 +377,10 @@ class State:
         if not gone:
             return
         self.flush()
+        # The deferred change first: the removal then moves only the rows after the first block
+        # removed (a delayed landmark's clones are near the end), where carrying W through it
+        # would make it the transaction's first rewrite, a gather of the whole triangle.
+        self._settle()
         n = self.n
         # The kept index ranges, in order.
         keep, start = [], 0
@@ -397,24 +426,40 @@ class State:
 
     def apply_correction(self, dx: np.ndarray, W: np.ndarray) -> None:
         """``x += dx``; ``P -= W W^T`` (the rank-m EKF covariance change, ``W = P H^T L^-T`` with
-        ``L L^T = S``): its lower triangle, and the vehicle rows from their columns."""
+        ``L L^T = S``, n x m), deferred (see the module's docstring) and joined to any change
+        still deferred."""
         n = self.n
+        if W.shape[0] != n:
+            raise StateError(f"correction of {W.shape[0]} rows for {n} states")
         self.flush()
+        self._x[:n] += dx
+        W = np.ascontiguousarray(W, dtype=float)
+        self._pending = W if self._pending is None else np.concatenate([self._pending, W], axis=1)
+
+    def _settle(self) -> None:
+        """Apply the deferred covariance change: its lower triangle in one pass, and the
+        vehicle rows from their columns."""
+        W = self._pending
+        if W is None:
+            return
+        self._pending = None
+        n = self.n
         src, dst = self._rewrite_buffers()
         lower_downdate(src[:n, :n], W, dst[:n, :n])
         dst[:N_VEHICLE, N_VEHICLE:n] = dst[N_VEHICLE:n, :N_VEHICLE].T
-        self._x[:n] += dx
 
     # --- transactions ------------------------------------------------------------------------
     def begin(self) -> None:
         """Start an all-or-nothing change: ``rollback`` returns to this point exactly."""
         if self._txn is not None:
             raise StateError("a transaction is already open")
+        self._settle()
         n = self.n
         self._txn = _Transaction(n, self._x[:n].copy(), dict(self._blocks), dict(self._first),
                                  None if self._phi is None else self._phi.copy(), (self._flat, self._cap))
 
     def commit(self) -> None:
+        self._settle()
         txn, self._txn = self._txn, None
         if txn is not None and txn.moved:
             self._spare = txn.base[0]  # the next transaction's second storage
@@ -423,6 +468,7 @@ class State:
         txn, self._txn = self._txn, None
         if txn is None:
             raise StateError("no transaction to roll back")
+        self._pending = None
         if txn.moved:
             self._spare = self._flat
             self._use(*txn.base)
@@ -499,6 +545,7 @@ class State:
         the covariance as it is stored (its lower triangle and the vehicle rows): half a copy.
         ``reuse``: an older snapshot whose storage is overwritten (it is invalid afterwards), so
         that a periodic copy never holds two copies of P while it is replaced."""
+        self._settle()
         n = self.n
         size = packed_lower_size(n)
         buf = None if reuse is None else reuse.buffer
@@ -521,6 +568,7 @@ class State:
     def restore(self, snap: "StateSnapshot") -> None:
         if self._txn is not None:
             raise StateError("cannot restore a snapshot inside a transaction")
+        self._pending = None
         n = snap.n
         self._reserve(n, keep=False)
         self._x[:n] = snap.x
@@ -537,6 +585,7 @@ class State:
         docstring)."""
         if self._txn is not None:
             raise StateError("cannot load a state inside a transaction")
+        self._pending = None
         n = len(x)
         if n > self.max_dim:
             raise StateError(f"state of {n} exceeds max_dim {self.max_dim}")
@@ -556,7 +605,9 @@ class State:
         """Cheap checks, O(n): a finite mean, finite and positive variances, and every 2x2
         landmark block and the vehicle block positive definite (a full Cholesky of P would cost
         O(n^3) per frame; see docs/reliability.md). Applies no pending prediction (reads never
-        change the arithmetic): the cross block and ``Phi`` are checked as they stand."""
+        change the arithmetic): the cross block and ``Phi`` are checked as they stand; a deferred
+        correction is applied."""
+        self._settle()
         n = self.n
         P = self._P[:n, :n]
         d = np.diag(P)
@@ -587,6 +638,7 @@ class State:
         """Add independent noise of standard deviations ``sigmas`` to the vehicle states: the
         covariance stays positive definite and the map and its correlations are kept."""
         self.flush()
+        self._settle()
         self._journal_vehicle()
         v = np.square(np.asarray(sigmas, dtype=float))
         self._P[np.arange(N_VEHICLE), np.arange(N_VEHICLE)] += v

@@ -583,43 +583,47 @@ class DelayedInitializer(Initializer):
     def _ray_solution(self, port, sights: list[Sighting], start) -> np.ndarray | None:
         """Gauss-Newton point of the rays from the poses' latest estimates (the least-squares
         intersection), started at ``start``; ``None`` unless it lies in front of every camera
-        within ``[r_min, r_max]``."""
-        poses = np.array([port.x[list(self._pose_idx(port, s))] for s in sights])
+        within ``[r_min, r_max]``. The point is 2-D: each step solves its 2x2 normal equations
+        in closed form (numpy's ``solve`` cost more than the rest of a step)."""
+        poses = port.x[np.array([self._pose_idx(port, s) for s in sights], dtype=np.intp)]
+        px, py = poses[:, 1], poses[:, 2]
         rays = poses[:, 0] + np.array([s.pan + s.z for s in sights])
         w2 = np.array([1.0 / s.sigma**2 for s in sights])
 
-        def residuals(L):
-            d = L - poses[:, 1:3]
-            return wrap(rays - np.arctan2(d[:, 1], d[:, 0])), d
+        def residuals(Lx, Ly):
+            dx, dy = Lx - px, Ly - py
+            return wrap(rays - np.arctan2(dy, dx)), dx, dy
 
-        L = np.array(start, dtype=float)
-        r, d = residuals(L)
-        cost = float(w2 @ r**2)
+        Lx, Ly = float(start[0]), float(start[1])
+        r, dx, dy = residuals(Lx, Ly)
+        cost = float(w2 @ (r * r))
         for _ in range(RAY_ITERATIONS):
-            q = np.einsum("ij,ij->i", d, d)
-            Z_l = np.stack([-d[:, 1], d[:, 0]], axis=1) / q[:, None]  # d bearing / d L
-            A = (Z_l * w2[:, None]).T @ Z_l
-            try:
-                step = np.linalg.solve(A, (Z_l * w2[:, None]).T @ r)
-            except np.linalg.LinAlgError:  # parallel rays: no point
+            q = dx * dx + dy * dy
+            Z_l = np.vstack([-dy, dx]) / q  # (2, k): d bearing / d L, one column per ray
+            Z_lw = Z_l * w2
+            (a, b), (_, c) = (Z_lw @ Z_l.T).tolist()
+            gx, gy = (Z_lw @ r).tolist()
+            det = a * c - b * b
+            if not (det > 0.0 and math.isfinite(det)):  # parallel rays: no point
                 return None
+            sx, sy = (c * gx - b * gy) / det, (a * gy - b * gx) / det
             for _ in range(6):  # halve a step that does not lower the cost
-                r_new, d_new = residuals(L + step)
-                cost_new = float(w2 @ r_new**2)
+                r_new, dx_new, dy_new = residuals(Lx + sx, Ly + sy)
+                cost_new = float(w2 @ (r_new * r_new))
                 if cost_new <= cost:
                     break
-                step = 0.5 * step
+                sx, sy = 0.5 * sx, 0.5 * sy
             else:
                 break
-            L, r, d, cost = L + step, r_new, d_new, cost_new
-            if float(np.hypot(*step)) < 1e-6 * float(np.min(np.sqrt(q))):
+            Lx, Ly, r, dx, dy, cost = Lx + sx, Ly + sy, r_new, dx_new, dy_new, cost_new
+            if math.hypot(sx, sy) < 1e-6 * math.sqrt(float(q.min())):
                 break
-        dist = np.hypot(d[:, 0], d[:, 1])
+        dist = np.hypot(dx, dy)
         p = self.params
-        if not (np.all(np.isfinite(L)) and np.all(np.abs(r) < math.pi / 2)
+        if not (math.isfinite(Lx) and math.isfinite(Ly) and np.all(np.abs(r) < math.pi / 2)
                 and np.all(dist >= p.r_min) and np.all(dist <= p.r_max)):
             return None
-        return L
+        return np.array([Lx, Ly])
 
 
 #: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
