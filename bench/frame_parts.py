@@ -40,6 +40,7 @@ PARTS = [
     (delayed.DelayedInitializer, "process", "initializer"),
     (delayed.DelayedInitializer, "_pairs", "  pairs scored"),
     (delayed.DelayedInitializer, "_ray_solution", "  the rays' least-squares point"),
+    (filter_mod.EkfSlam, "fuse_block", "  the rays' pose rows fused (fuse_block)"),
     (filter_mod.EkfSlam, "bearings_at", "  the rays' linearization (batched)"),
     (filter_mod.EkfSlam, "bearing_rows", "  stored bearing rows (pair fallback, batched)"),
     (state_mod.State, "augment", "  new landmark (augment)"),

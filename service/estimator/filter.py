@@ -24,7 +24,7 @@ from .measurement import MotionModel, UpdateModel
 from .propagator import ImuMotion
 from .state import State, StateError
 from .state_helper import InitializerPort
-from .updater import MeasurementStatus, Row, fuse
+from .updater import MeasurementStatus, Row, fuse, fuse_block
 from .vehicle import N_VEHICLE, POSE
 
 #: Frame time and filter time must agree to this (s): the sequencer predicts to the frame time.
@@ -321,7 +321,15 @@ class EkfSlam:
         return src[list(POSE)].copy()
 
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
-        statuses = fuse(self.state, rows, self.config.gate, math.nan if self.t is None else self.t)
+        return self._counted(fuse(self.state, rows, self.config.gate, math.nan if self.t is None else self.t))
+
+    def fuse_block(self, source_id, kind, idx, H, innovations) -> list[MeasurementStatus]:
+        """``fuse`` of whitened rows of one source given densely over distinct state indices
+        (``updater.fuse_block``)."""
+        return self._counted(fuse_block(self.state, source_id, kind, idx, H, innovations, self.config.gate,
+                                        math.nan if self.t is None else self.t))
+
+    def _counted(self, statuses: list[MeasurementStatus]) -> list[MeasurementStatus]:
         for s in statuses:
             self.counters["fused" if s.fused else f"rejected_{s.reason}"] += 1
         return statuses

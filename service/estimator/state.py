@@ -218,9 +218,23 @@ class State:
         n = self.n
         cols = np.asarray(cols, dtype=np.intp)
         out = self._P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
-        for k, c in enumerate(cols.tolist()):
-            if c > N_VEHICLE:
-                out[N_VEHICLE:c, k] = self._P[c, N_VEHICLE:c]
+        # Above the diagonal, from the rows: a run of consecutive columns (a block) at once.
+        cl = cols.tolist()
+        k = 0
+        while k < len(cl):
+            c0, j = cl[k], k + 1
+            while j < len(cl) and cl[j] == cl[j - 1] + 1:
+                j += 1
+            if c0 < N_VEHICLE:  # the vehicle's own columns are whole
+                j = k + 1
+            elif j - k == 1:
+                out[N_VEHICLE:c0, k] = self._P[c0, N_VEHICLE:c0]
+            else:
+                c1 = c0 + j - k
+                out[N_VEHICLE:c0, k:j] = self._P[c0:c1, N_VEHICLE:c0].T
+                B = self._P[c0:c1, c0:c1]  # the run's own block: its lower triangle mirrored
+                out[c0:c1, k:j] = np.where(np.tri(c1 - c0, dtype=bool), B, B.T)
+            k = j
         W = self._pending
         if W is not None:
             out -= W @ W[cols].T

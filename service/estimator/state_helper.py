@@ -90,5 +90,8 @@ class InitializerPort:
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]:
         return self._filt.fuse(rows)
 
+    def fuse_block(self, source_id, kind: str, idx, H, innovations) -> list[MeasurementStatus]:
+        return self._filt.fuse_block(source_id, kind, idx, H, innovations)
+
     def map_landmark(self, source_id: int, key: Hashable, record: InitRecord) -> None:
         self._filt.add_landmark(source_id, record, key)

@@ -62,19 +62,46 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     # of its call overhead.
     H = np.bincount(row_of * cols.size + where, weights=np.concatenate([r.H for r in rows]),
                     minlength=m * cols.size).reshape(m, cols.size)
+    return _fuse(state, cols, H, np.array([r.R for r in rows]), np.array([r.innovation for r in rows]),
+                 [(r.source_id, r.kind) for r in rows], gate, t)
+
+
+def fuse_block(state: State, source_id: int, kind: str, idx, H: np.ndarray, innovations: np.ndarray,
+               gate: float, t: float) -> list[MeasurementStatus]:
+    """``fuse`` of rows of one source with unit noise (whitened), given densely: ``H`` (m, k)
+    over the distinct state indices ``idx`` (k,). The same arithmetic as the rows one by one,
+    without a ``Row`` each (a committed landmark's rays: 15 rows of 48 entries)."""
+    idx = np.asarray(idx, dtype=np.intp)
+    m = H.shape[0]
+    if m == 0:
+        return []
+    order = np.argsort(idx)
+    cols = idx[order]
+    if cols.size > 1 and not (cols[1:] > cols[:-1]).all():
+        raise StateError("fuse_block: repeated state indices")
+    return _fuse(state, cols, H[:, order], np.ones(m), np.asarray(innovations, dtype=float),
+                 [(source_id, kind)] * m, gate, t)
+
+
+def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.ndarray, sources: list,
+          gate: float, t: float) -> list[MeasurementStatus]:
+    """Gate and fuse the rows ``H`` (m, len(cols)) over the sorted distinct state indices
+    ``cols``, with noise variances ``R`` and innovations ``nu``; ``sources``: (source id, kind)
+    of each row."""
+    n = state.n
+    m = H.shape[0]
     PHt = state.columns(cols) @ H.T  # (n, m)
     S = H @ PHt[cols, :]
-    S.flat[:: m + 1] += np.array([r.R for r in rows])
+    S.flat[:: m + 1] += R
     var = S.diagonal().copy()
-    nu = np.array([r.innovation for r in rows])
     if not (np.isfinite(S).all() and (var > 0.0).all() and np.isfinite(nu).all()):
         raise StateError("innovation covariance is not finite and positive")
     nis = nu * nu / var
     accept = nis <= gate
     statuses = [
-        MeasurementStatus(t, r.source_id, r.kind, nu_i, var_i, nis_i, ratio_i, ok_i, "fused" if ok_i else "gate")
-        for r, nu_i, var_i, nis_i, ratio_i, ok_i in zip(
-            rows, nu.tolist(), var.tolist(), nis.tolist(), (nis / gate).tolist(), accept.tolist())
+        MeasurementStatus(t, sid, kind, nu_i, var_i, nis_i, ratio_i, ok_i, "fused" if ok_i else "gate")
+        for (sid, kind), nu_i, var_i, nis_i, ratio_i, ok_i in zip(
+            sources, nu.tolist(), var.tolist(), nis.tolist(), (nis / gate).tolist(), accept.tolist())
     ]
     a = np.flatnonzero(accept)
     if a.size == 0:

@@ -54,8 +54,8 @@ def test_every_reader_sees_the_symmetric_covariance_the_upper_triangle_is_never_
     poison = iu[0] >= N_VEHICLE  # the map's upper triangle: stale storage
     st._P[iu[0][poison], iu[1][poison]] = np.nan
     np.testing.assert_array_equal(st.P, P)
-    cols = [0, 3, 40, 41, 160]
-    np.testing.assert_array_equal(st.columns(cols), P[:, cols])
+    for cols in ([0, 3, 40, 41, 160], [3, 4, 5, 6, 7, 90, *range(100, 112), 164]):  # runs of columns
+        np.testing.assert_array_equal(st.columns(cols), P[:, cols])
     idx = np.array([[1, 7, 8, 100], [150, 3, 20, 21]])
     np.testing.assert_array_equal(st.sub_covs(idx), np.stack([P[np.ix_(i, i)] for i in idx]))
     np.testing.assert_array_equal(st.cov(("b", 30)), P[65:67, 65:67])

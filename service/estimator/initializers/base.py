@@ -111,6 +111,11 @@ class FilterPort(Protocol):
 
     def fuse(self, rows: list[Row]) -> list[MeasurementStatus]: ...
 
+    def fuse_block(self, source_id, kind: str, idx, H, innovations) -> list[MeasurementStatus]:
+        """``fuse`` of whitened rows (unit noise) of one source, ``H`` (m, k) dense over the
+        distinct state indices ``idx``."""
+        ...
+
     def map_landmark(self, source_id: int, key: Hashable, record: "InitRecord") -> None:
         """Block ``key`` is now the map landmark ``source_id``."""
         ...

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..angles import wrap
 from ..triangulation import MIN_ABS_SIN, Intersection
-from ..updater import MeasurementStatus, Row
+from ..updater import MeasurementStatus
 from ..vehicle import POSE
 from . import inverse_depth as idf
 from .base import InitRecord, Initializer, Pending, require_positive_fields
@@ -127,28 +127,72 @@ class Candidate:
 
 
 @dataclass(slots=True)
-class PairEstimate:
-    a: Sighting
-    b: Sighting
-    ix: Intersection
-    idx: np.ndarray  # the six state indices [psi_a, x_a, y_a, psi_b, x_b, y_b]
-    G_x: np.ndarray  # (2, 6) dL/d(those states)
-    noise: np.ndarray  # (2, 2) bearing-noise part of the covariance
-    cov: np.ndarray  # (2, 2) predicted covariance of the point
-    cov_relative: np.ndarray  # (2, 2) the same, of the point relative to the newer camera
-    sigma_alpha: float  # standard deviation of the parallax
+class _PairArrays:
+    """The pairs scored together (``DelayedInitializer._pairs``), stacked; a ``PairEstimate``
+    is one of them, read from here when asked."""
 
-    @property
-    def score(self) -> float:
-        """Predicted uncertainty of the pair's geometry: trace of the covariance of the point
-        relative to the camera (m^2). The vehicle's own position uncertainty is common to every
-        pair and carried exactly by the cross-covariances, so it must not veto an initialization
-        (after a long drift it would veto all of them)."""
-        return float(self.cov_relative[0, 0] + self.cov_relative[1, 1])
+    idx: np.ndarray  # (k, 6) the state indices [psi_a, x_a, y_a, psi_b, x_b, y_b]
+    G: np.ndarray  # (k, 2, 6) dL/d(those states)
+    noise: np.ndarray  # (k, 2, 2)
+    cov: np.ndarray  # (k, 2, 2)
+    cov_relative: np.ndarray  # (k, 2, 2)
+    points: np.ndarray  # (k, 2)
+
+
+class PairEstimate:
+    """One pair of sightings: the scalars the policies test are attributes; the point's
+    Jacobians and covariances (``ix``, ``idx``, ``G_x``, ``noise``, ``cov``, ``cov_relative``)
+    are read from the pairs' stacked arrays when asked (most pairs are never chosen)."""
+
+    __slots__ = ("a", "b", "parallax", "r1", "r2", "sigma_alpha", "score", "_arrays", "_i", "_ix")
+
+    def __init__(self, a: Sighting, b: Sighting, parallax: float, r1: float, r2: float, sigma_alpha: float,
+                 score: float, arrays: _PairArrays, i: int):
+        self.a, self.b = a, b
+        self.parallax = parallax  # wrap(theta_b - theta_a), the camera's rotation between them
+        self.r1, self.r2 = r1, r2  # signed ranges along the rays of a and b
+        self.sigma_alpha = sigma_alpha  # standard deviation of the parallax
+        #: Predicted uncertainty of the pair's geometry: trace of the covariance of the point
+        #: relative to the camera (m^2). The vehicle's own position uncertainty is common to
+        #: every pair and carried exactly by the cross-covariances, so it must not veto an
+        #: initialization (after a long drift it would veto all of them).
+        self.score = score
+        self._arrays, self._i, self._ix = arrays, i, None
 
     @property
     def range(self) -> float:
-        return max(self.ix.r1, self.ix.r2)
+        return max(self.r1, self.r2)
+
+    @property
+    def ix(self) -> Intersection:
+        if self._ix is None:
+            G = self._arrays.G[self._i]
+            self._ix = Intersection(self._arrays.points[self._i], self.r1, self.r2, self.parallax,
+                                    G[:, 1:3], G[:, 0], G[:, 4:6], G[:, 3])
+        return self._ix
+
+    @property
+    def idx(self) -> np.ndarray:
+        return self._arrays.idx[self._i]
+
+    @property
+    def G_x(self) -> np.ndarray:
+        return self._arrays.G[self._i]
+
+    @property
+    def noise(self) -> np.ndarray:
+        """The bearing-noise part of the covariance (2, 2)."""
+        return self._arrays.noise[self._i]
+
+    @property
+    def cov(self) -> np.ndarray:
+        """The predicted covariance of the point (2, 2)."""
+        return self._arrays.cov[self._i]
+
+    @property
+    def cov_relative(self) -> np.ndarray:
+        """The same, of the point relative to the newer camera."""
+        return self._arrays.cov_relative[self._i]
 
 
 class DelayedInitializer(Initializer):
@@ -192,14 +236,14 @@ class DelayedInitializer(Initializer):
     def admissible(self, pair: PairEstimate) -> bool:
         """The constraint on a pair: parallax, its significance, and ranges."""
         p = self.params
-        a = abs(pair.ix.parallax)
+        a = abs(pair.parallax)
         score = pair.score
         return (
             math.isfinite(score) and score > 0.0  # a numerically broken pair is no candidate
             and p.alpha_min <= a <= math.pi - p.alpha_min
             and a > p.kappa * pair.sigma_alpha
-            and p.r_min <= pair.ix.r1 <= p.r_max
-            and p.r_min <= pair.ix.r2 <= p.r_max
+            and p.r_min <= pair.r1 <= p.r_max
+            and p.r_min <= pair.r2 <= p.r_max
         )
 
     def choose(self, pairs: list[PairEstimate], forced: bool) -> PairEstimate | None:
@@ -437,17 +481,13 @@ class DelayedInitializer(Initializer):
         var_alpha = P6[:, 0, 0] + P6[:, 3, 3] - 2.0 * P6[:, 0, 3] + va + vb
         sigma_alpha = np.sqrt(np.maximum(var_alpha, 0.0))
         points = np.stack([X[:, 1] + r1 * c1, X[:, 2] + r1 * s1], axis=1)
+        arrays = _PairArrays(idx, G, noise, cov, cov_relative, points)
+        score = cov_relative[:, 0, 0] + cov_relative[:, 1, 1]
         # Scalars converted once for all pairs (per-element numpy indexing costs more).
-        scalars = zip(ok.tolist(), r1.tolist(), r2.tolist(), wrap(th2 - th1).tolist(), sigma_alpha.tolist())
-        out: list[PairEstimate | None] = []
-        for i, ((a, b), (ok_i, r1_i, r2_i, parallax, sigma_alpha_i)) in enumerate(zip(pairs, scalars)):
-            if not ok_i:
-                out.append(None)
-                continue
-            Gi = G[i]
-            ix = Intersection(points[i], r1_i, r2_i, parallax, Gi[:, 1:3], Gi[:, 0], Gi[:, 4:6], Gi[:, 3])
-            out.append(PairEstimate(a, b, ix, idx[i], Gi, noise[i], cov[i], cov_relative[i], sigma_alpha_i))
-        return out
+        scalars = zip(ok.tolist(), wrap(th2 - th1).tolist(), r1.tolist(), r2.tolist(), sigma_alpha.tolist(),
+                      score.tolist())
+        return [PairEstimate(a, b, *values, arrays, i) if ok_i else None
+                for i, ((a, b), (ok_i, *values)) in enumerate(zip(pairs, scalars))]
 
     def _admissible_stored_pairs(self, port, cand: Candidate) -> list[PairEstimate]:
         pairs = self._pairs(port, list(itertools.combinations(cand.stored, 2)))
@@ -570,15 +610,14 @@ class DelayedInitializer(Initializer):
         w = np.array([1.0 / s.sigma for s in sights])
         idx = pose_idx.reshape(-1)
         H_l = Z_l * w[:, None]
-        H_p = np.zeros((n, 3 * n))
-        H_p.reshape(n, n, 3)[np.arange(n), np.arange(n)] = Z_pose * w[:, None]  # row i: pose i
+        Z_pose_w = Z_pose * w[:, None]  # H_p: block-diagonal, row i the whitened Z_pose of pose i
         nu = innovations * w
         Q, R = np.linalg.qr(H_l, mode="complete")
-        R_inv = np.linalg.inv(R[:2])
-        Q1, Q2 = Q[:, :2], Q[:, 2:]
-        port.add_block(key, point + R_inv @ (Q1.T @ nu), idx, -R_inv @ (Q1.T @ H_p), R_inv @ R_inv.T, first=point)
-        H_null, nu_null = Q2.T @ H_p, Q2.T @ nu
-        return port.fuse([Row(cand.source_id, "stored", idx, H_null[i], float(nu_null[i]), 1.0) for i in range(n - 2)])
+        R_inv = np.linalg.inv(R[:2])  # R is upper triangular
+        # Q^T H_p, column block i = Q[i]^T Z_pose_w[i] (the only non-zero row of H_p there).
+        QH_p = (Q.T[:, :, None] * Z_pose_w[None, :, :]).reshape(n, 3 * n)
+        port.add_block(key, point + R_inv @ (Q[:, :2].T @ nu), idx, -R_inv @ QH_p[:2], R_inv @ R_inv.T, first=point)
+        return port.fuse_block(cand.source_id, "stored", idx, QH_p[2:], Q[:, 2:].T @ nu)
 
     def _ray_solution(self, port, sights: list[Sighting], start) -> np.ndarray | None:
         """Gauss-Newton point of the rays from the poses' latest estimates (the least-squares
