@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from typing import Hashable
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf
 
 from .vehicle import N_VEHICLE
 
@@ -81,6 +82,14 @@ def capacity(n: int, max_dim: int) -> int:
     """The covariance's row stride for ``n`` states: room to grow by a few dozen states (or 3%)
     before a re-layout, a resident overhead of as much."""
     return min(max_dim, n + max(64, n // 32))
+
+
+def cholesky_lower(S: np.ndarray) -> np.ndarray | None:
+    """The lower Cholesky factor of ``S`` (from its lower triangle), ``None`` if ``S`` is not
+    positive definite: the LAPACK call ``np.linalg.cholesky`` makes (the same factor, bit for
+    bit on every matrix tried), at a sixth of its wrapper's cost (10 us a call)."""
+    L, info = dpotrf(S, lower=1, clean=1)
+    return L if info == 0 else None
 
 
 #: Rows per block of the downdate: a block's strip of P and of W stay in cache.
@@ -217,23 +226,30 @@ class State:
         self.flush()
         n = self.n
         cols = np.asarray(cols, dtype=np.intp)
-        out = self._P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
-        # Above the diagonal, from the rows: a run of consecutive columns (a block) at once.
+        P = self._P
+        out = np.empty((n, cols.size), order="F")  # as P[:, cols] gives it (the products' BLAS path)
+        # By runs of consecutive columns (a delayed landmark's clones are one run of 48), each
+        # from the storage's parts: the vehicle rows (whole), the rows above the run's diagonal
+        # block (stored as the run's rows), its diagonal block, the rows below (its columns).
         cl = cols.tolist()
         k = 0
         while k < len(cl):
             c0, j = cl[k], k + 1
             while j < len(cl) and cl[j] == cl[j - 1] + 1:
                 j += 1
-            if c0 < N_VEHICLE:  # the vehicle's own columns are whole
+            if c0 < N_VEHICLE:  # a vehicle column is stored whole
                 j = k + 1
-            elif j - k == 1:
-                out[N_VEHICLE:c0, k] = self._P[c0, N_VEHICLE:c0]
+                out[:, k] = P[:n, c0]
             else:
                 c1 = c0 + j - k
-                out[N_VEHICLE:c0, k:j] = self._P[c0:c1, N_VEHICLE:c0].T
-                B = self._P[c0:c1, c0:c1]  # the run's own block: its lower triangle mirrored
-                out[c0:c1, k:j] = np.where(np.tri(c1 - c0, dtype=bool), B, B.T)
+                out[:N_VEHICLE, k:j] = P[:N_VEHICLE, c0:c1]
+                out[N_VEHICLE:c0, k:j] = P[c0:c1, N_VEHICLE:c0].T
+                if j - k == 1:
+                    out[c0, k] = P[c0, c0]
+                else:
+                    B = P[c0:c1, c0:c1]  # its lower triangle mirrored
+                    out[c0:c1, k:j] = np.where(np.tri(c1 - c0, dtype=bool), B, B.T)
+                out[c1:n, k:j] = P[c1:n, c0:c1]
             k = j
         W = self._pending
         if W is not None:
@@ -430,13 +446,20 @@ class State:
         for k in removed:
             del self._blocks[k]
             del self._first[k]
-        # Blocks are replaced, never changed in place: a transaction keeps the old ones.
+        # Blocks are replaced, never changed in place: a transaction keeps the old ones. They
+        # are kept in offset order (appended at the end, never reordered), so only the last ones,
+        # after the lowest removed, move: O(blocks moved), not O(map).
         offsets = [g.offset for _, g in gone]
         shifts = np.cumsum([g.size for _, g in gone]).tolist()
         lowest = offsets[0]
-        for k, b in list(self._blocks.items()):
-            if b.offset > lowest:
-                self._blocks[k] = Block(b.offset - shifts[bisect.bisect_left(offsets, b.offset) - 1], b.size)
+        moved = []
+        for k in reversed(self._blocks):
+            b = self._blocks[k]
+            if b.offset < lowest:
+                break
+            moved.append((k, Block(b.offset - shifts[bisect.bisect_left(offsets, b.offset) - 1], b.size)))
+        for k, b in reversed(moved):
+            self._blocks[k] = b
 
     def apply_correction(self, dx: np.ndarray, W: np.ndarray) -> None:
         """``x += dx``; ``P -= W W^T`` (the rank-m EKF covariance change, ``W = P H^T L^-T`` with
@@ -629,10 +652,8 @@ class State:
             raise StateError("non-finite state or covariance")
         if np.any(d <= 0.0):
             raise StateError(f"non-positive variance at index {int(np.argmin(d))}")
-        try:
-            np.linalg.cholesky(P[:N_VEHICLE, :N_VEHICLE])
-        except np.linalg.LinAlgError:
-            raise StateError("vehicle covariance is not positive definite") from None
+        if cholesky_lower(P[:N_VEHICLE, :N_VEHICLE]) is None:
+            raise StateError("vehicle covariance is not positive definite")
         if not np.all(np.isfinite(P[:N_VEHICLE, :])) or (self._phi is not None and not np.all(np.isfinite(self._phi))):
             raise StateError("non-finite vehicle cross-covariance")
         offs = np.array([b.offset for b in self._blocks.values() if b.size == 2], dtype=np.intp)

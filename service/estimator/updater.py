@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.lapack import dtrtrs
 
-from .state import State, StateError
+from .state import State, StateError, cholesky_lower
 
 
 @dataclass(slots=True)
@@ -108,10 +108,9 @@ def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.n
         return statuses
     if a.size < m:  # keep the accepted rows only
         S, PHt, nu = S[np.ix_(a, a)], PHt[:, a], nu[a]
-    try:
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
-        raise StateError("innovation covariance is not positive definite") from None
+    L = cholesky_lower(S)
+    if L is None:
+        raise StateError("innovation covariance is not positive definite")
     # K = PHt S^-1 = W L^-1, so K PHt^T = W W^T and K nu = W (L^-1 nu).
     W = _solve_lower(L, PHt.T).T  # (n, m_a)
     dx = W @ _solve_lower(L, nu)
@@ -123,7 +122,7 @@ def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.n
 
 
 def _solve_lower(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``L^-1 b`` for the C-ordered lower-triangular ``L``: the LAPACK call
+    """``L^-1 b`` for the lower-triangular ``L``: the LAPACK call
     ``scipy.linalg.solve_triangular`` makes (the same result), without its validation's overhead,
     which cost more than the solve for a frame's few rows."""
     x, info = dtrtrs(L.T, b, lower=0, trans=1)

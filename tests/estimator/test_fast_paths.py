@@ -330,3 +330,19 @@ def test_storage_past_the_live_block_is_given_back():
 
     first = -(-8 * 1000 // mmap.PAGESIZE) * mmap.PAGESIZE // 8  # the first whole page past them
     assert flat[first - 1] == 1.0 and flat[first] == 0.0 and flat[-1] == 0.0  # released: zeros again
+
+
+def test_blocks_stay_in_offset_order_and_tile_the_state_through_removals_and_appends():
+    # remove_many shifts only the blocks after the lowest one removed, found from the end of
+    # the block table: that needs the table in offset order.
+    st = random_state(n_blocks=10, seed=5)
+    rng = np.random.default_rng(3)
+    for step in range(6):
+        keys = list(st.keys())
+        st.remove_many([keys[i] for i in rng.choice(len(keys), size=2, replace=False)])
+        st.augment(("new", step), [0.0, 0.0, 0.0], list(POSE), np.eye(3))
+        offset = N_VEHICLE
+        for key in st.keys():
+            assert st.block(key).offset == offset, (step, key)
+            offset += st.block(key).size
+        assert offset == st.n
