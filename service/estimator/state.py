@@ -226,31 +226,10 @@ class State:
         self.flush()
         n = self.n
         cols = np.asarray(cols, dtype=np.intp)
-        P = self._P
-        out = np.empty((n, cols.size), order="F")  # as P[:, cols] gives it (the products' BLAS path)
-        # By runs of consecutive columns (a delayed landmark's clones are one run of 48), each
-        # from the storage's parts: the vehicle rows (whole), the rows above the run's diagonal
-        # block (stored as the run's rows), its diagonal block, the rows below (its columns).
-        cl = cols.tolist()
-        k = 0
-        while k < len(cl):
-            c0, j = cl[k], k + 1
-            while j < len(cl) and cl[j] == cl[j - 1] + 1:
-                j += 1
-            if c0 < N_VEHICLE:  # a vehicle column is stored whole
-                j = k + 1
-                out[:, k] = P[:n, c0]
-            else:
-                c1 = c0 + j - k
-                out[:N_VEHICLE, k:j] = P[:N_VEHICLE, c0:c1]
-                out[N_VEHICLE:c0, k:j] = P[c0:c1, N_VEHICLE:c0].T
-                if j - k == 1:
-                    out[c0, k] = P[c0, c0]
-                else:
-                    B = P[c0:c1, c0:c1]  # its lower triangle mirrored
-                    out[c0:c1, k:j] = np.where(np.tri(c1 - c0, dtype=bool), B, B.T)
-                out[c1:n, k:j] = P[c1:n, c0:c1]
-            k = j
+        out = self._P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
+        for k, c in enumerate(cols.tolist()):
+            if c > N_VEHICLE:
+                out[N_VEHICLE:c, k] = self._P[c, N_VEHICLE:c]
         W = self._pending
         if W is not None:
             out -= W @ W[cols].T
