@@ -222,7 +222,8 @@ class State:
         return out
 
     def columns(self, cols) -> np.ndarray:
-        """``P[:, cols]`` (n x k, a copy); pending prediction is applied first."""
+        """``P[:, cols]`` (n x k, a copy); pending prediction is applied first, the deferred
+        correction is subtracted from these columns."""
         self.flush()
         n = self.n
         cols = np.asarray(cols, dtype=np.intp)
@@ -245,7 +246,8 @@ class State:
         return out
 
     def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
-        """Covariance elements at index arrays ``I``, ``J`` (broadcast), from the storage."""
+        """Covariance elements at index arrays ``I``, ``J`` (broadcast): the storage's, less the
+        deferred change's."""
         row = np.where(I < N_VEHICLE, I, np.maximum(I, J))
         out = self._P[row, I + J - row]
         W = self._pending
