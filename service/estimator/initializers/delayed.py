@@ -636,9 +636,12 @@ class DelayedInitializer(Initializer):
         Lx, Ly = float(start[0]), float(start[1])
         r, dx, dy = residuals(Lx, Ly)
         cost = float(w2 @ (r * r))
+        Z_l = np.empty((2, len(sights)))  # d bearing / d L, one column per ray
         for _ in range(RAY_ITERATIONS):
             q = dx * dx + dy * dy
-            Z_l = np.vstack([-dy, dx]) / q  # (2, k): d bearing / d L, one column per ray
+            np.negative(dy, out=Z_l[0])
+            Z_l[1] = dx
+            Z_l /= q
             Z_lw = Z_l * w2
             (a, b), (_, c) = (Z_lw @ Z_l.T).tolist()
             gx, gy = (Z_lw @ r).tolist()
