@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 from scipy.linalg.lapack import dtrtrs
 
-from .state import State, StateError
+from .state import State, StateError, cholesky_lower
 
 
 @dataclass(slots=True)
@@ -45,7 +45,8 @@ class MeasurementStatus:
 
 
 #: ``refine(cols, P[:, cols], H, nu, R, rows, dx) -> dx``: a better mean correction than the EKF
-#: step ``dx`` of the accepted rows (``iterated.refine``); the covariance change is the step's.
+#: step ``dx`` of the accepted ``rows`` (``H``, ``nu``, ``R`` theirs; ``iterated.refine``); the
+#: covariance change is the step's.
 MeanRefiner = Callable[..., np.ndarray]
 
 
@@ -69,36 +70,66 @@ def fuse(state: State, rows: list[Row], gate: float, t: float,
     # of its call overhead.
     H = np.bincount(row_of * cols.size + where, weights=np.concatenate([r.H for r in rows]),
                     minlength=m * cols.size).reshape(m, cols.size)
+    row_refine = None
+    if refine is not None:
+        def row_refine(cols, Pc, H, nu, R, accepted, dx):
+            return refine(cols, Pc, H, nu, R, [rows[i] for i in accepted.tolist()], dx)
+    return _fuse(state, cols, H, np.array([r.R for r in rows]), np.array([r.innovation for r in rows]),
+                 [(r.source_id, r.kind) for r in rows], gate, t, row_refine)
+
+
+def fuse_block(state: State, source_id: int, kind: str, idx, H: np.ndarray, innovations: np.ndarray,
+               gate: float, t: float) -> list[MeasurementStatus]:
+    """``fuse`` of rows of one source with unit noise (whitened), given densely: ``H`` (m, k)
+    over the distinct state indices ``idx`` (k,). The same arithmetic as the rows one by one,
+    without a ``Row`` each (a committed landmark's rays: 15 rows of 48 entries)."""
+    idx = np.asarray(idx, dtype=np.intp)
+    m = H.shape[0]
+    if m == 0:
+        return []
+    order = np.argsort(idx)
+    cols = idx[order]
+    if cols.size > 1 and not (cols[1:] > cols[:-1]).all():
+        raise StateError("fuse_block: repeated state indices")
+    return _fuse(state, cols, H[:, order], np.ones(m), np.asarray(innovations, dtype=float),
+                 [(source_id, kind)] * m, gate, t)
+
+
+def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.ndarray, sources: list,
+          gate: float, t: float, refine=None) -> list[MeasurementStatus]:
+    """Gate and fuse the rows ``H`` (m, len(cols)) over the sorted distinct state indices
+    ``cols``, with noise variances ``R`` and innovations ``nu``; ``sources``: (source id, kind)
+    of each row. ``refine(cols, P[:, cols], H, nu, R, accepted, dx)``: of the accepted rows (their
+    indices ``accepted``), a better mean correction than the EKF step ``dx``."""
+    n = state.n
+    m = H.shape[0]
     Pc = state.columns(cols)
     PHt = Pc @ H.T  # (n, m)
     S = H @ PHt[cols, :]
-    S.flat[:: m + 1] += np.array([r.R for r in rows])
+    S.flat[:: m + 1] += R
     var = S.diagonal().copy()
-    nu = np.array([r.innovation for r in rows])
     if not (np.isfinite(S).all() and (var > 0.0).all() and np.isfinite(nu).all()):
         raise StateError("innovation covariance is not finite and positive")
     nis = nu * nu / var
     accept = nis <= gate
     statuses = [
-        MeasurementStatus(t, r.source_id, r.kind, nu_i, var_i, nis_i, ratio_i, ok_i, "fused" if ok_i else "gate")
-        for r, nu_i, var_i, nis_i, ratio_i, ok_i in zip(
-            rows, nu.tolist(), var.tolist(), nis.tolist(), (nis / gate).tolist(), accept.tolist())
+        MeasurementStatus(t, sid, kind, nu_i, var_i, nis_i, ratio_i, ok_i, "fused" if ok_i else "gate")
+        for (sid, kind), nu_i, var_i, nis_i, ratio_i, ok_i in zip(
+            sources, nu.tolist(), var.tolist(), nis.tolist(), (nis / gate).tolist(), accept.tolist())
     ]
     a = np.flatnonzero(accept)
     if a.size == 0:
         return statuses
     if a.size < m:  # keep the accepted rows only
-        S, PHt, nu, H = S[np.ix_(a, a)], PHt[:, a], nu[a], H[a]
-    try:
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
-        raise StateError("innovation covariance is not positive definite") from None
+        S, PHt, nu = S[np.ix_(a, a)], PHt[:, a], nu[a]
+    L = cholesky_lower(S)
+    if L is None:
+        raise StateError("innovation covariance is not positive definite")
     # K = PHt S^-1 = W L^-1, so K PHt^T = W W^T and K nu = W (L^-1 nu).
     W = _solve_lower(L, PHt.T).T  # (n, m_a)
     dx = W @ _solve_lower(L, nu)
     if refine is not None:
-        kept = [rows[i] for i in a.tolist()]
-        dx = refine(cols, Pc, H, nu, np.array([r.R for r in kept]), kept, dx)
+        dx = refine(cols, Pc, H[a], nu, R[a], a, dx)
     if not (np.isfinite(W).all() and np.isfinite(dx).all()):
         raise StateError("non-finite Kalman gain")
     assert W.shape[0] == n
@@ -107,7 +138,7 @@ def fuse(state: State, rows: list[Row], gate: float, t: float,
 
 
 def _solve_lower(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``L^-1 b`` for the C-ordered lower-triangular ``L``: the LAPACK call
+    """``L^-1 b`` for the lower-triangular ``L``: the LAPACK call
     ``scipy.linalg.solve_triangular`` makes (the same result), without its validation's overhead,
     which cost more than the solve for a frame's few rows."""
     x, info = dtrtrs(L.T, b, lower=0, trans=1)
