@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from service.estimator import bearing, observability
+from service.estimator.angles import wrap
 from service.estimator.filter import EkfSlam, FilterConfig
 from service.estimator.initializers import make_initializer
-from service.samples import ImuSample
+from service.samples import BearingFrame, ImuSample
 
 from .numdiff import jacobian
 from .test_filter import LANDMARKS, rotation_nullspace
@@ -128,8 +129,6 @@ def test_jacobians_key_accepts_oc_and_rejects_unknown():
 def loop_closure_filter(iterations, jacobians="fej"):
     """A vehicle far off its map (a loop closing): two landmarks known well, the vehicle's
     position uncertain by metres, bearings that pull it back."""
-    from scipy.linalg import block_diag
-
     cfg = FilterConfig(x0=(0.3, 1.0, 0.0, 4.0, -3.0), P0_sigma=(0.05, 0.1, 0.1, 3.0, 3.0), gate=1e9,
                        jacobians=jacobians, iterations=iterations, iteration_threshold=1e-6)
     filt = EkfSlam(cfg, make_initializer("constrained"), t0=0.0)
@@ -139,7 +138,7 @@ def loop_closure_filter(iterations, jacobians="fej"):
     for lid, lm in lms.items():
         filt.insert_landmark(lid, lm + rng.normal(0, 0.05, 2), np.eye(2) * 0.01)
     obs = tuple((lid, bearing.predict(truth_pose, lm, 0.1, False)) for lid, lm in lms.items())
-    return filt, BearingFrame(0.0, 0.1, obs), block_diag
+    return filt, BearingFrame(0.0, 0.1, obs)
 
 
 def frame_solution(filt, frame):
@@ -161,15 +160,11 @@ def frame_solution(filt, frame):
     return least_squares(residuals, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15).x
 
 
-from service.samples import BearingFrame  # noqa: E402
-from service.estimator.angles import wrap  # noqa: E402
-
-
 def test_iterated_update_converges_to_the_gauss_newton_solution_of_the_frame():
-    filt, frame, _ = loop_closure_filter(iterations=20)
+    filt, frame = loop_closure_filter(iterations=20)
     filt._prior_xv = filt.state.x[:5].copy()
     expected = frame_solution(filt, frame)
-    plain, _, _ = loop_closure_filter(iterations=0)
+    plain, _ = loop_closure_filter(iterations=0)
     plain.update(frame)
     filt.update(frame)
     assert filt.counters["frames_iterated"] == 1 and filt.counters["iterations"] > 1
@@ -181,9 +176,9 @@ def test_iterated_update_converges_to_the_gauss_newton_solution_of_the_frame():
 
 
 def test_iterated_update_keeps_a_nearly_linear_step():
-    filt, frame, _ = loop_closure_filter(iterations=20)
+    filt, frame = loop_closure_filter(iterations=20)
     filt.config = dataclasses.replace(filt.config, iteration_threshold=1e3)
-    plain, _, _ = loop_closure_filter(iterations=0)
+    plain, _ = loop_closure_filter(iterations=0)
     filt.update(frame)
     plain.update(frame)
     assert filt.counters["frames_iterated"] == 0
@@ -193,7 +188,7 @@ def test_iterated_update_keeps_a_nearly_linear_step():
 def test_iterated_update_is_rolled_back_with_its_frame(monkeypatch):
     from service.estimator.state import StateError
 
-    filt, frame, _ = loop_closure_filter(iterations=20)
+    filt, frame = loop_closure_filter(iterations=20)
     x, P = filt.state.x.copy(), filt.state.P
 
     def unhealthy():
