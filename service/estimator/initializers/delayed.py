@@ -157,7 +157,8 @@ class PairEstimate:
         #: every pair and carried exactly by the cross-covariances, so it must not veto an
         #: initialization (after a long drift it would veto all of them).
         self.score = score
-        self._arrays, self._i, self._ix = arrays, i, None
+        self._arrays, self._i = arrays, i
+        self._ix: Intersection | None = None
 
     @property
     def range(self) -> float:
@@ -486,8 +487,8 @@ class DelayedInitializer(Initializer):
         # Scalars converted once for all pairs (per-element numpy indexing costs more).
         scalars = zip(ok.tolist(), wrap(th2 - th1).tolist(), r1.tolist(), r2.tolist(), sigma_alpha.tolist(),
                       score.tolist())
-        return [PairEstimate(a, b, *values, arrays, i) if ok_i else None
-                for i, ((a, b), (ok_i, *values)) in enumerate(zip(pairs, scalars))]
+        return [PairEstimate(a, b, alpha, ra, rb, sa, sc, arrays, i) if ok_i else None
+                for i, ((a, b), (ok_i, alpha, ra, rb, sa, sc)) in enumerate(zip(pairs, scalars))]
 
     def _admissible_stored_pairs(self, port, cand: Candidate) -> list[PairEstimate]:
         pairs = self._pairs(port, list(itertools.combinations(cand.stored, 2)))
