@@ -60,7 +60,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "fusion_thread": (True, "", "fuse on a worker thread, so a long update never holds back a state publication (off: inline on the loop)"),
         "state_on_motion": (True, "", "publish a state as soon as a motion sample (IMU) arrives, not only on the tick (least latency)"),
         "max_pending_jobs": (4000, "", "fusion jobs queued at most; beyond, inputs wait in the inbox (and it drops the excess, flagged)"),
-        "realtime_priority": (0, "", "SCHED_FIFO priority (1-99) of the loop thread, so other processes on the computer cannot delay a tick; 0: the normal scheduler. Needs CAP_SYS_NICE (docker run --cap-add SYS_NICE); refused, the loop runs normally and diagnostics say why"),
+        "realtime_priority": (0, "", "SCHED_FIFO priority (1-99) of the loop thread, so other processes on the computer cannot delay a tick; 0: the normal scheduler. Needs CAP_SYS_NICE or RLIMIT_RTPRIO >= it (docker run --ulimit rtprio=N); refused, the loop runs normally and diagnostics say why"),
         "inbox_max_bytes": (8 * 1024 * 1024, "B", "input bytes held between ticks; beyond, new records are dropped and counted"),
         "inbox_max_records": (20000, "", "input records held between ticks; beyond, new records are dropped and counted"),
     },
