@@ -36,15 +36,17 @@ PARTS = [
     (filter_mod.EkfSlam, "bearing_row", "bearing rows"),
     (filter_mod.EkfSlam, "fuse", "fuse"),
     (state_mod.State, "columns", "  P[:, cols]"),
-    (state_mod.State, "apply_correction", "  the downdate"),
+    (state_mod.State, "apply_correction", "  the correction (x; the downdate deferred)"),
     (delayed.DelayedInitializer, "process", "initializer"),
     (delayed.DelayedInitializer, "_pairs", "  pairs scored"),
     (delayed.DelayedInitializer, "_ray_solution", "  the rays' least-squares point"),
+    (filter_mod.EkfSlam, "fuse_block", "  the rays' pose rows fused (fuse_block)"),
     (filter_mod.EkfSlam, "bearings_at", "  the rays' linearization (batched)"),
     (filter_mod.EkfSlam, "bearing_rows", "  stored bearing rows (pair fallback, batched)"),
     (state_mod.State, "augment", "  new landmark (augment)"),
     (state_mod.State, "remove_many", "  clones removed"),
     (state_mod.State, "check_health", "health check"),
+    (state_mod.State, "_settle", "  the downdate (deferred, once per frame)"),
 ]
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..samples import SampleError
-from . import bearing
+from . import bearing, iterated, observability
 from .angles import wrap
 from .bearing_update import BearingUpdate
 from .initializers.base import InitRecord, Initializer, Pending
@@ -24,11 +24,15 @@ from .measurement import MotionModel, UpdateModel
 from .propagator import ImuMotion
 from .state import State, StateError
 from .state_helper import InitializerPort
-from .updater import MeasurementStatus, Row, fuse
+from .updater import MeasurementStatus, Row, fuse, fuse_block
 from .vehicle import N_VEHICLE, POSE
 
 #: Frame time and filter time must agree to this (s): the sequencer predicts to the frame time.
 TIME_TOLERANCE = 1e-9
+
+
+#: The filter's linearization choices (``FilterConfig.jacobians``).
+JACOBIANS = ("fej", "standard", "oc")
 
 
 class TimeError(ValueError):
@@ -51,8 +55,17 @@ class FilterConfig:
     P0_sigma: tuple[float, ...] = (math.radians(0.1), 0.01, 0.01, 0.01, 0.01)  # same units
     #: "fej": first-estimates Jacobians (landmarks and clones at their first estimate, the
     #: vehicle at its prior), which keep the unobservable global heading unobservable;
-    #: "standard": every Jacobian at the latest estimate, the textbook EKF.
+    #: "standard": every Jacobian at the latest estimate, the textbook EKF; "oc":
+    #: observability-constrained, bearing Jacobians at the latest estimate with their component
+    #: along the unobservable directions (taken at the first estimates) removed
+    #: (``observability``), the rest as with "fej".
     jacobians: str = "fej"
+    #: Re-linearizations of a frame's mean (``iterated``: the Gauss-Newton solution of the
+    #: frame's bearings) when its EKF step is far from linear; 0: the plain EKF step.
+    iterations: int = 0
+    #: Bearing sigmas: a frame is iterated when the first re-linearized step moves a predicted
+    #: bearing by more than this.
+    iteration_threshold: float = 0.3
 
     def validate(self) -> None:
         def positive(name, seq):
@@ -71,8 +84,11 @@ class FilterConfig:
             raise ValueError("imu_density needs 3 values, x0 and P0_sigma 5")
         if not np.all(np.isfinite(self.x0)):
             raise ValueError("x0: must be finite")
-        if self.jacobians not in ("fej", "standard"):
-            raise ValueError(f"jacobians: must be 'fej' or 'standard', got {self.jacobians!r}")
+        if self.jacobians not in JACOBIANS:
+            raise ValueError(f"jacobians: must be one of {', '.join(JACOBIANS)}, got {self.jacobians!r}")
+        if not (isinstance(self.iterations, int) and 0 <= self.iterations <= 50):
+            raise ValueError(f"iterations: must be an integer in [0, 50], got {self.iterations!r}")
+        positive("iteration_threshold", [self.iteration_threshold])
         if int(self.max_landmarks) < 1 or int(self.max_clones) < 0:
             raise ValueError("max_landmarks must be >= 1 and max_clones >= 0")
 
@@ -107,7 +123,9 @@ class EkfSlam:
         self.landmarks: dict[int, tuple] = {}  # source id -> state key
         self.init_log: list[InitRecord] = []
         self.counters: Counter[str] = Counter()
-        self.fej = config.jacobians == "fej"
+        # "oc" linearizes like FEJ (prior, first estimates) except for the bearing Jacobians.
+        self.fej = config.jacobians in ("fej", "oc")
+        self.oc = config.jacobians == "oc"
         self._prior_xv: np.ndarray | None = None  # vehicle before the last update (FEJ)
 
     # --- prediction ----------------------------------------------------------------------------
@@ -227,14 +245,19 @@ class EkfSlam:
     def bearing_row(self, source_id, kind, z, pan, R, clone_key, lm_key) -> Row:
         """The linearized bearing of landmark ``lm_key`` seen from the vehicle (``clone_key``
         None) or from a pose clone. The innovation is at the latest estimate; with FEJ the
-        Jacobian is at the first estimates (the prior for the vehicle)."""
+        Jacobian is at the first estimates (the prior for the vehicle); with "oc" at the latest
+        estimate, constrained to be blind to the world's rotation about the first estimates."""
         st = self.state
         pose_idx, pose, pose_lin = self._bearing_pose(clone_key)
         lm_off = st.block(lm_key).offset
         lm = st.mean(lm_key)
         z_hat = bearing.predict(pose, lm, pan, jacobians=False)
         lm_lin = st.first_estimate(lm_key) if self.fej else lm
-        _, Z_pose, Z_l = bearing.predict(pose_lin, lm_lin, pan)
+        if self.oc:
+            _, Z_pose, Z_l = bearing.predict(pose, lm, pan)
+            Z_pose, Z_l = (a[0] for a in observability.constrain(Z_pose, Z_l, pose_lin, lm_lin))
+        else:
+            _, Z_pose, Z_l = bearing.predict(pose_lin, lm_lin, pan)
         idx = np.array([*pose_idx, lm_off, lm_off + 1])
         return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
 
@@ -245,8 +268,12 @@ class EkfSlam:
         will use for it (with FEJ the pose's first estimate or prior, and ``point``), and the
         innovation at the latest pose."""
         pose_idx, pose, pose_lin = self._bearing_pose(clone_key)
-        z_hat = bearing.predict(pose, point, pan, jacobians=False)
-        _, Z_pose, Z_l = bearing.predict(pose_lin, point, pan)
+        if self.oc:
+            z_hat, Z_pose, Z_l = bearing.predict(pose, point, pan)
+            Z_pose, Z_l = (a[0] for a in observability.constrain(Z_pose, Z_l, pose_lin, point))
+        else:
+            z_hat = bearing.predict(pose, point, pan, jacobians=False)
+            _, Z_pose, Z_l = bearing.predict(pose_lin, point, pan)
         return np.array(pose_idx), Z_pose, Z_l, wrap(z - z_hat)
 
     def _bearing_pose(self, clone_key):
@@ -305,8 +332,14 @@ class EkfSlam:
                 lin_list.append(st.first_estimate(c) if self.fej else x[o : o + 3])
         pose_idx = np.array(idx_list, dtype=np.intp).reshape(k, 3)
         pans = np.asarray(pans, dtype=float)
-        z_hat = bearing.predict_many(x[pose_idx], np.broadcast_to(lm, (k, 2)), pans, jacobians=False)
-        Z_pose, Z_l = bearing.jacobians_many(np.array(lin_list).reshape(k, 3), np.broadcast_to(lm_lin, (k, 2)))
+        poses = x[pose_idx]
+        z_hat = bearing.predict_many(poses, np.broadcast_to(lm, (k, 2)), pans, jacobians=False)
+        pose_lin = np.array(lin_list).reshape(k, 3)
+        if self.oc:
+            Z_pose, Z_l = bearing.jacobians_many(poses, np.broadcast_to(lm, (k, 2)))
+            Z_pose, Z_l = observability.constrain(Z_pose, Z_l, pose_lin, np.broadcast_to(lm_lin, (k, 2)))
+        else:
+            Z_pose, Z_l = bearing.jacobians_many(pose_lin, np.broadcast_to(lm_lin, (k, 2)))
         return pose_idx, Z_pose, Z_l, wrap(np.asarray(zs, dtype=float) - z_hat)
 
     def vehicle_linearization_point(self) -> np.ndarray:
@@ -320,13 +353,33 @@ class EkfSlam:
         src = self._prior_xv if self.fej and self._prior_xv is not None else self.state.x
         return src[list(POSE)].copy()
 
-    def fuse(self, rows: list[Row], gate: float | None = None) -> list[MeasurementStatus]:
-        """Gate each row at ``gate`` (the configured per-bearing gate by default) and fuse."""
-        statuses = fuse(self.state, rows, self.config.gate if gate is None else gate,
-                        math.nan if self.t is None else self.t)
+    def fuse(self, rows: list[Row], iterate: bool = False) -> list[MeasurementStatus]:
+        """Gate and fuse ``rows`` at once. ``iterate``: the rows are bearings of mapped landmarks
+        (and ranges), whose mean may be iterated (``FilterConfig.iterations``)."""
+        refine = self._refine if iterate and self.config.iterations > 0 else None
+        return self._counted(fuse(self.state, rows, self.config.gate, math.nan if self.t is None else self.t, refine))
+
+    def fuse_block(self, source_id, kind, idx, H, innovations, gate: float | None = None) -> list[MeasurementStatus]:
+        """``fuse`` of whitened rows of one source given densely over distinct state indices
+        (``updater.fuse_block``), each gated at ``gate`` (the configured per-bearing gate by
+        default)."""
+        return self._counted(fuse_block(self.state, source_id, kind, idx, H, innovations,
+                                        self.config.gate if gate is None else gate,
+                                        math.nan if self.t is None else self.t))
+
+    def _counted(self, statuses: list[MeasurementStatus]) -> list[MeasurementStatus]:
         for s in statuses:
             self.counters["fused" if s.fused else f"rejected_{s.reason}"] += 1
         return statuses
+
+    def _refine(self, cols, Pc, H, nu, R, rows, dx):
+        problem = iterated.FrameProblem(self.state.x.copy(), cols, Pc, H, nu, R,
+                                        [r.kind for r in rows], [r.idx for r in rows])
+        dx, steps = iterated.refine(problem, dx, self.config.iterations, self.config.iteration_threshold)
+        if steps:
+            self.counters["frames_iterated"] += 1
+            self.counters["iterations"] += steps
+        return dx
 
     # --- map -----------------------------------------------------------------------------------
     def insert_landmark(self, source_id: int, mean, cov) -> None:

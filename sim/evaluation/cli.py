@@ -44,7 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--jacobians",
         default="fej,standard",
-        help="filter variants: fej (first-estimates Jacobians), standard (textbook EKF), or both",
+        help="filter variants, comma-separated: fej (first-estimates Jacobians), standard (textbook EKF), "
+        "oc (observability-constrained); filter keys after &, e.g. fej&iterations=4",
     )
     p.add_argument("--no-batch", action="store_true", help="skip the references (full smoother, causal optimum)")
     p.add_argument(
@@ -92,10 +93,20 @@ def main(args: argparse.Namespace, command: str) -> int:
             make_initializer(name, **params)
         except ValueError as e:
             raise SystemExit(f"--initializers {variant!r}: {e}") from None
+    import dataclasses
+
+    from service.estimator.filter import JACOBIANS, FilterConfig
+
+    from .runner import split_mode
+
     modes = [m for m in args.jacobians.split(",") if m]
     for m in modes:
-        if m not in ("fej", "standard"):
-            raise SystemExit(f"unknown --jacobians {m!r}: choose fej, standard")
+        try:
+            jacobians, overrides = split_mode(m)
+            dataclasses.replace(FilterConfig(), jacobians=jacobians, **overrides).validate()
+        except (ValueError, TypeError) as e:
+            raise SystemExit(f"--jacobians {m!r}: {e} (choose {', '.join(JACOBIANS)}, "
+                             "with filter keys as &key=value)") from None
     variants = tuple(n if m == "fej" else f"{n}@{m}" for m in modes for n in inits)
     specs = [s.partition(":") for s in (list_scenarios() if args.scenarios == "all" else args.scenarios.split(",")) if s]
     try:
@@ -153,8 +164,9 @@ def main(args: argparse.Namespace, command: str) -> int:
         fig_dir.mkdir(parents=True, exist_ok=True)
     for s in scenarios:
         for m in modes:
-            names = [v for v in variants if (("@" in v) == (m != "fej"))]
-            label = "first-estimates Jacobians" if m == "fej" else "standard EKF Jacobians"
+            names = [v for v in variants if split_variant(v)[1] == m]
+            label = {"fej": "first-estimates Jacobians", "standard": "standard EKF Jacobians",
+                     "oc": "observability-constrained Jacobians"}.get(m, f"filter {m}")
             parts.append(markdown_table(s, report[s], names, label))
         parts.append(references_text(s, report[s]))
         parts.append(paired_table(s, report[s]))

@@ -109,8 +109,12 @@ class FilterPort(Protocol):
         """``bearing_at`` of several sightings of one point, built at once and stacked."""
         ...
 
-    def fuse(self, rows: list[Row], gate: float | None = None) -> list[MeasurementStatus]:
-        """Gate each row at ``gate`` (default: the filter's per-bearing gate), fuse the rest."""
+    def fuse(self, rows: list[Row]) -> list[MeasurementStatus]: ...
+
+    def fuse_block(self, source_id, kind: str, idx, H, innovations, gate: float | None = None) -> list[MeasurementStatus]:
+        """``fuse`` of whitened rows (unit noise) of one source, ``H`` (m, k) dense over the
+        distinct state indices ``idx``, each gated at ``gate`` (default: the filter's per-bearing
+        gate)."""
         ...
 
     def map_landmark(self, source_id: int, key: Hashable, record: "InitRecord") -> None:
