@@ -415,16 +415,7 @@ def split_variant(variant: str) -> tuple[str, str, dict]:
     initializer parameters as ``+key=value`` (numbers where they parse as one)."""
     head, _, mode = variant.partition("@")
     name, *items = head.split("+")
-    params: dict = {}
-    for item in items:
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            raise ValueError(f"variant {variant!r}: expected +key=value, got {item!r}")
-        try:
-            params[key] = float(value)
-        except ValueError:
-            params[key] = value
-    return name, mode or "fej", params
+    return name, mode or "fej", _key_values(items, f"variant {variant!r}", "+", float)
 
 
 def split_mode(mode: str) -> tuple[str, dict]:
@@ -433,16 +424,21 @@ def split_mode(mode: str) -> tuple[str, dict]:
     import ast
 
     jacobians, *items = mode.split("&")
-    overrides: dict = {}
+    return jacobians, _key_values(items, f"filter variant {mode!r}", "&", ast.literal_eval)
+
+
+def _key_values(items: list[str], what: str, sep: str, parse) -> dict:
+    """``key=value`` items as a dict, each value parsed where it parses, else kept as text."""
+    out: dict = {}
     for item in items:
         key, eq, value = item.partition("=")
         if not eq or not key:
-            raise ValueError(f"filter variant {mode!r}: expected &key=value, got {item!r}")
+            raise ValueError(f"{what}: expected {sep}key=value, got {item!r}")
         try:
-            overrides[key] = ast.literal_eval(value)
+            out[key] = parse(value)
         except (ValueError, SyntaxError):
-            overrides[key] = value
-    return jacobians, overrides
+            out[key] = value
+    return out
 
 
 def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_series: bool = True,
