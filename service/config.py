@@ -153,6 +153,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "hopeless_after": (_D.hopeless_after, "", "delayed: sightings after which a candidate with no admissible pair may be evicted when the clone budget is full"),
         "early": (_D.early, "", "delayed: none, or inverse-depth: a candidate is also an inverse-depth feature whose bearings update the vehicle at once; the pair still decides when to commit (docs/method.md#inverse-depth-features)"),
         "unpaired": (_D.unpaired, "", "delayed: a candidate decided without an admissible pair is dropped (drop), or becomes an inverse-depth feature from its stored sightings (inverse-depth)"),
+        "full_buffer": (_D.full_buffer, "", "delayed: a full sighting buffer forces a decision (decide), or is only thinned so the candidate waits for a better pair (thin)"),
         # Inverse depth (Civera): docs/method.md.
         "rho0": (_I.rho0, "1/m", "inverse-depth (and the delayed initializers' features, initializer.early/unpaired): initial inverse depth of a feature"),
         "sigma_rho": (_I.sigma_rho, "1/m", "inverse-depth: its standard deviation"),

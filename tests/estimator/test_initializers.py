@@ -79,3 +79,25 @@ def test_constrained_beats_the_naive_delayed_baselines(short_run):
     for baseline in ("parallax-threshold", "first-pair"):
         assert init_err["constrained"] < init_err[baseline], init_err
         assert pos["constrained"] < pos[baseline], pos
+
+
+@pytest.fixture(scope="module")
+def slow_sweep_run():
+    sc = dataclasses.replace(load_scenario("webmap_slow_sweep"), duration_max=70.0)
+    return simulate(sc, 7205)
+
+
+def test_a_full_buffer_only_thins_when_told_to(slow_sweep_run):
+    # On a slowly panning camera the buffer fills with nearly consecutive frames and the
+    # default decides there with the looser bound; "thin" waits for the quality bound instead.
+    decide = run_filter(slow_sweep_run, "constrained")
+    thin = run_filter(slow_sweep_run, "constrained", {"full_buffer": "thin"})
+    assert any(rec.trigger == "buffer_full" for rec in decide.init_log)
+    assert thin.init_log
+    assert {rec.trigger for rec in thin.init_log} <= {"quality", "lost", "max_wait"}
+    assert thin.init_counters["thinned"] > decide.init_counters.get("thinned", 0)
+
+
+def test_full_buffer_rejects_an_unknown_choice():
+    with pytest.raises(ValueError, match="full_buffer"):
+        make_initializer("constrained", full_buffer="wait")

@@ -41,6 +41,7 @@ from .base import InitRecord, Initializer, Pending, require_positive_fields
 NAN = float("nan")
 EARLY = ("none", "inverse-depth")
 UNPAIRED = ("drop", "inverse-depth")
+FULL_BUFFER = ("decide", "thin")
 
 
 @dataclass(frozen=True)
@@ -91,13 +92,20 @@ class DelayedParams:
     #: A candidate decided without an admissible pair: "drop" it with its stored bearings, or
     #: make it an "inverse-depth" feature from them (converted later by the linearity index).
     unpaired: str = "drop"
+    #: A full buffer: "decide" forces a decision (the looser forced bound), "thin" only thins
+    #: it, so the candidate waits for a pair that passes the quality bound (or is decided when
+    #: lost or too old). On a slowly panning camera the buffer fills in 3-5 s of nearly
+    #: consecutive frames (docs/estimator.md, "A slowly sweeping camera").
+    full_buffer: str = "decide"
 
     def __post_init__(self) -> None:
-        require_positive_fields(self, skip=("early", "unpaired"))
+        require_positive_fields(self, skip=("early", "unpaired", "full_buffer"))
         if self.early not in EARLY:
             raise ValueError(f"initializer.early: choose one of {', '.join(EARLY)}, got {self.early!r}")
         if self.unpaired not in UNPAIRED:
             raise ValueError(f"initializer.unpaired: choose one of {', '.join(UNPAIRED)}, got {self.unpaired!r}")
+        if self.full_buffer not in FULL_BUFFER:
+            raise ValueError(f"initializer.full_buffer: choose one of {', '.join(FULL_BUFFER)}, got {self.full_buffer!r}")
         if self.alpha_min >= math.pi / 2:
             raise ValueError("initializer.alpha_min: must be below pi/2")
         if self.r_min >= self.r_max:
@@ -274,7 +282,8 @@ class DelayedInitializer(Initializer):
             trigger = self.trigger
             if choice is None and self._full(cand):
                 # The buffer is full: decide now, or make room by thinning it.
-                choice, trigger = self.choose(admissible, forced=True), "buffer_full"
+                forced = self.params.full_buffer == "decide"
+                choice, trigger = (self.choose(admissible, forced=True) if forced else None), "buffer_full"
                 if choice is None:
                     self._thin(port, cand)
             if choice is not None:
