@@ -35,11 +35,21 @@ class Probe(cp.Traced):
         times = [s.t for s in sights]
         lid = cand.source_id
         n_before = len(self.ctx.trace)
+        if CLONES_AT_LATEST:
+            # Diagnostic only: the commit linearizes the clones at their latest estimates.
+            st = port._filt.state
+            for s in cand.stored:
+                st._first[s.clone] = st.mean(s.clone).copy()
         out = super()._initialize(port, cand, pair, current, trigger)
         if len(self.ctx.trace) == n_before:
             return out
         rec = self.ctx.trace[-1]
         key = ("lm", lid)
+        if ORACLE_FIRST:
+            # Diagnostic only: the landmark's first estimate (FEJ's linearization point from
+            # now on) placed where the truth is relative to the vehicle's estimate.
+            truth_now = self.ctx.run.truth_at(port.t)
+            port._filt.state._first[key] = self.ctx.truth[lid] + (port.x[[POSE[1], POSE[2]]] - truth_now[3:5])
         li = list(port.indices(key))
         idx = li + [POSE[1], POSE[2]]
         C = port.sub_cov(idx)
@@ -60,9 +70,20 @@ class Probe(cp.Traced):
         return out
 
 
+ORACLE_FIRST = False
+CLONES_AT_LATEST = False
+
+
 def run_variant(run, variant):
+    """consist_probe's variants, and ``oracle_first``: the default with each new landmark's
+    first estimate at the truth (shifted by the vehicle's error at the commit): how much of the
+    overconfidence is FEJ linearizing at the committed point; ``clones_at_latest``: the commit's
+    Jacobians at the clones' latest estimates instead of their first ones."""
+    global ORACLE_FIRST, CLONES_AT_LATEST
+    ORACLE_FIRST = variant == "oracle_first"
+    CLONES_AT_LATEST = variant == "clones_at_latest"
     cp.Traced = Probe  # the consist_probe driver builds its initializer by this name
-    return cp.run_variant(run, variant)
+    return cp.run_variant(run, "default" if ORACLE_FIRST or CLONES_AT_LATEST else variant)
 
 
 def describe(inits):
