@@ -60,7 +60,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "fusion_thread": (True, "", "fuse on a worker thread, so a long update never holds back a state publication (off: inline on the loop)"),
         "state_on_motion": (True, "", "publish a state as soon as a motion sample (IMU) arrives, not only on the tick (least latency)"),
         "max_pending_jobs": (4000, "", "fusion jobs queued at most; beyond, inputs wait in the inbox (and it drops the excess, flagged)"),
-        "realtime_priority": (0, "", "SCHED_FIFO priority (1-99) of the loop thread, so other processes on the computer cannot delay a tick; 0: the normal scheduler. Needs CAP_SYS_NICE (docker run --cap-add SYS_NICE); refused, the loop runs normally and diagnostics say why"),
+        "realtime_priority": (0, "", "SCHED_FIFO priority (1-99) of the loop thread, so other processes on the computer cannot delay a tick; 0: the normal scheduler. Needs CAP_SYS_NICE or RLIMIT_RTPRIO >= it (docker run --ulimit rtprio=N); refused, the loop runs normally and diagnostics say why"),
         "inbox_max_bytes": (8 * 1024 * 1024, "B", "input bytes held between ticks; beyond, new records are dropped and counted"),
         "inbox_max_records": (20000, "", "input records held between ticks; beyond, new records are dropped and counted"),
     },
@@ -118,7 +118,9 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "max_landmarks": (_F.max_landmarks, "", "map size the state is preallocated for"),
         "max_clones": (_F.max_clones, "", "pose clones held by a delayed initializer at once"),
         "max_dt": (_F.max_dt, "s", "longest IMU interval integrated in one step"),
-        "jacobians": (_F.jacobians, "", "fej (first-estimates) or standard"),
+        "jacobians": (_F.jacobians, "", "fej (first-estimates), standard, or oc (observability-constrained: latest estimates, blind to the unobservable rotation)"),
+        "iterations": (_F.iterations, "", "re-linearizations of a frame's bearing mean when its EKF step is far from linear (0: the plain EKF step)"),
+        "iteration_threshold": (_F.iteration_threshold, "sigma", "iterate a frame when re-linearizing moves a predicted bearing by more than this"),
         "motion": ("imu", "", "the propagation input: a registered motion source (imu, or odometry for a wheeled robot without an IMU; service/sensors.py)"),
         "sigma_range": (range_update.SIGMA_RANGE, "m", "noise of a range beside a bearing ([id, bearing, range] in a frame)"),
         "x0": (list(_F.x0), "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),
@@ -356,6 +358,8 @@ class ServiceConfig:
                 x0=tuple(f["x0"]),
                 P0_sigma=tuple(f["sigma0"]),
                 jacobians=f["jacobians"],
+                iterations=f["iterations"],
+                iteration_threshold=f["iteration_threshold"],
             )
             fc.validate()
         except (ValueError, TypeError) as e:

@@ -9,6 +9,7 @@ stores, so a frame costs O(n^2 m), never O(n^3), and touches half the covariance
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy.linalg.lapack import dtrtrs
@@ -43,7 +44,14 @@ class MeasurementStatus:
     reason: str  # "fused", "gate", or why not
 
 
-def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[MeasurementStatus]:
+#: ``refine(cols, P[:, cols], H, nu, R, rows, dx) -> dx``: a better mean correction than the EKF
+#: step ``dx`` of the accepted ``rows`` (``H``, ``nu``, ``R`` theirs; ``iterated.refine``); the
+#: covariance change is the step's.
+MeanRefiner = Callable[..., np.ndarray]
+
+
+def fuse(state: State, rows: list[Row], gate: float, t: float,
+         refine: MeanRefiner | None = None) -> list[MeasurementStatus]:
     """Gate and fuse ``rows`` jointly; the state is changed only if every check has passed."""
     if not rows:
         return []
@@ -62,8 +70,12 @@ def fuse(state: State, rows: list[Row], gate: float, t: float) -> list[Measureme
     # of its call overhead.
     H = np.bincount(row_of * cols.size + where, weights=np.concatenate([r.H for r in rows]),
                     minlength=m * cols.size).reshape(m, cols.size)
+    row_refine = None
+    if refine is not None:
+        def row_refine(cols, Pc, H, nu, R, accepted, dx):
+            return refine(cols, Pc, H, nu, R, [rows[i] for i in accepted.tolist()], dx)
     return _fuse(state, cols, H, np.array([r.R for r in rows]), np.array([r.innovation for r in rows]),
-                 [(r.source_id, r.kind) for r in rows], gate, t)
+                 [(r.source_id, r.kind) for r in rows], gate, t, row_refine)
 
 
 def fuse_block(state: State, source_id: int, kind: str, idx, H: np.ndarray, innovations: np.ndarray,
@@ -84,13 +96,15 @@ def fuse_block(state: State, source_id: int, kind: str, idx, H: np.ndarray, inno
 
 
 def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.ndarray, sources: list,
-          gate: float, t: float) -> list[MeasurementStatus]:
+          gate: float, t: float, refine=None) -> list[MeasurementStatus]:
     """Gate and fuse the rows ``H`` (m, len(cols)) over the sorted distinct state indices
     ``cols``, with noise variances ``R`` and innovations ``nu``; ``sources``: (source id, kind)
-    of each row."""
+    of each row. ``refine(cols, P[:, cols], H, nu, R, accepted, dx)``: of the accepted rows (their
+    indices ``accepted``), a better mean correction than the EKF step ``dx``."""
     n = state.n
     m = H.shape[0]
-    PHt = state.columns(cols) @ H.T  # (n, m)
+    Pc = state.columns(cols)
+    PHt = Pc @ H.T  # (n, m)
     S = H @ PHt[cols, :]
     S.flat[:: m + 1] += R
     var = S.diagonal().copy()
@@ -114,6 +128,8 @@ def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.n
     # K = PHt S^-1 = W L^-1, so K PHt^T = W W^T and K nu = W (L^-1 nu).
     W = _solve_lower(L, PHt.T).T  # (n, m_a)
     dx = W @ _solve_lower(L, nu)
+    if refine is not None:
+        dx = refine(cols, Pc, H[a], nu, R[a], a, dx)
     if not (np.isfinite(W).all() and np.isfinite(dx).all()):
         raise StateError("non-finite Kalman gain")
     assert W.shape[0] == n

@@ -415,16 +415,30 @@ def split_variant(variant: str) -> tuple[str, str, dict]:
     initializer parameters as ``+key=value`` (numbers where they parse as one)."""
     head, _, mode = variant.partition("@")
     name, *items = head.split("+")
-    params: dict = {}
+    return name, mode or "fej", _key_values(items, f"variant {variant!r}", "+", float)
+
+
+def split_mode(mode: str) -> tuple[str, dict]:
+    """A variant's filter part: ``"fej"`` -> (fej, {}); ``"oc&iterations=4"`` -> (oc,
+    {"iterations": 4}): filter configuration keys as ``&key=value`` (Python literals)."""
+    import ast
+
+    jacobians, *items = mode.split("&")
+    return jacobians, _key_values(items, f"filter variant {mode!r}", "&", ast.literal_eval)
+
+
+def _key_values(items: list[str], what: str, sep: str, parse) -> dict:
+    """``key=value`` items as a dict, each value parsed where it parses, else kept as text."""
+    out: dict = {}
     for item in items:
         key, eq, value = item.partition("=")
         if not eq or not key:
-            raise ValueError(f"variant {variant!r}: expected +key=value, got {item!r}")
+            raise ValueError(f"{what}: expected {sep}key=value, got {item!r}")
         try:
-            params[key] = float(value)
-        except ValueError:
-            params[key] = value
-    return name, mode or "fej", params
+            out[key] = parse(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_series: bool = True,
@@ -441,7 +455,8 @@ def evaluate_run(scenario, seed: int, initializers, batch: bool = True, keep_ser
     traces = {}
     for variant in initializers:
         name, mode, params = split_variant(variant)
-        traces[variant] = run_filter(run, name, params, jacobians=mode)
+        jacobians, overrides = split_mode(mode)
+        traces[variant] = run_filter(run, name, params, jacobians=jacobians, **overrides)
     seen = sightings_by_landmark(run)
     out = {name: metrics(run, tr, seen) for name, tr in traces.items()}
     batch_metrics = None
