@@ -100,3 +100,25 @@ def test_a_marginalized_candidate_leaves_no_block_behind(forward_run):
     P = filt.state.P
     np.testing.assert_allclose(P, P.T, atol=1e-12)
     assert np.linalg.eigvalsh(P).min() > 0
+
+
+def test_the_joint_gate_quantile_is_scipys_chi2_to_the_last_digit():
+    from scipy.stats import chi2
+
+    from service.estimator.initializers.delayed import chi2_quantile
+
+    for p in (0.95, 0.99, 0.999):
+        for dof in range(1, 101):
+            assert chi2_quantile(p, dof) == float(chi2.ppf(p, dof))
+
+
+def test_the_service_does_not_import_scipy_stats():
+    """scipy.stats is 30 MB of resident memory the running service does not need (the
+    evaluation's smoother uses it, and imports it itself)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", "import sys, service.loop, service.cli; "
+                          "print(sorted(m for m in sys.modules if m.startswith('scipy.stats')))"],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

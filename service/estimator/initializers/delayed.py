@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import itertools
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from ..angles import wrap
 from ..triangulation import MIN_ABS_SIN, Intersection
@@ -574,7 +575,7 @@ class DelayedInitializer(Initializer):
         Q2 = Q[:, 2:]
         H_null, nu_null = Q2.T @ H_p, Q2.T @ (innovations * w)
         S = H_null @ port.sub_cov(idx) @ H_null.T + np.eye(n - 2)
-        if float(nu_null @ np.linalg.solve(S, nu_null)) > float(chi2.ppf(MARGINALIZE_GATE, n - 2)):
+        if float(nu_null @ np.linalg.solve(S, nu_null)) > chi2_quantile(MARGINALIZE_GATE, n - 2):
             self.counters["marginalize_gate"] += 1
             return []
         self.counters["marginalized_rows"] += n - 2
@@ -729,6 +730,13 @@ RAY_ITERATIONS = 10
 #: Joint chi-square probability a marginalized candidate's rows must pass together (one
 #: inconsistent id must not move the poses: per row, the filter's gate would let it in part).
 MARGINALIZE_GATE = 0.99
+
+
+@functools.lru_cache(maxsize=256)
+def chi2_quantile(p: float, dof: int) -> float:
+    """``scipy.stats.chi2.ppf(p, dof)``, the same arithmetic (scipy's own ``_ppf``), without
+    importing scipy.stats: that import alone is 30 MB of the service's resident memory."""
+    return float(2.0 * gammaincinv(dof / 2.0, p))
 
 
 def _index(stored: list[Sighting], s: Sighting) -> int:
