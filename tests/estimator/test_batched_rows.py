@@ -15,11 +15,17 @@ from .numdiff import jacobian
 RNG = np.random.default_rng(11)
 
 
+def _geometry(k: int, heading_sigma: float, pan_max: float):
+    """k random poses [psi, x, y], landmarks and pans (drawn in that order from RNG)."""
+    poses = RNG.normal(size=(k, 3)) * [heading_sigma, 20, 20]
+    lms = RNG.normal(size=(k, 2)) * 20
+    pans = RNG.uniform(-pan_max, pan_max, size=k)
+    return poses, lms, pans
+
+
 def test_predict_many_is_predict_bit_for_bit():
     k = 40
-    poses = RNG.normal(size=(k, 3)) * [3, 20, 20]
-    lms = RNG.normal(size=(k, 2)) * 20
-    pans = RNG.uniform(-3, 3, size=k)
+    poses, lms, pans = _geometry(k, heading_sigma=3, pan_max=3)
     z, Z_pose, Z_l = bearing.predict_many(poses, lms, pans)
     for i in range(k):
         zi, Zp, Zl = bearing.predict(poses[i], lms[i], pans[i])
@@ -33,9 +39,7 @@ def test_predict_many_is_predict_bit_for_bit():
 @pytest.mark.parametrize("trial", range(3))
 def test_predict_many_jacobians_against_numerical_differentiation(trial):
     k = 5
-    poses = RNG.normal(size=(k, 3)) * [2, 20, 20]
-    lms = RNG.normal(size=(k, 2)) * 20
-    pans = RNG.uniform(-1, 1, size=k)
+    poses, lms, pans = _geometry(k, heading_sigma=2, pan_max=1)
     _, Z_pose, Z_l = bearing.predict_many(poses, lms, pans)
     for i in range(k):
         num_pose = jacobian(lambda p: bearing.predict_many(p[None], lms[i : i + 1], pans[i : i + 1], False),
