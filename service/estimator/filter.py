@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from ..samples import SampleError
-from . import bearing, iterated, observability
+from ..samples import BearingFrame, SampleError
+from . import bearing, iterated, observability, relinearize
 from .angles import wrap
 from .bearing_update import BearingUpdate
 from .initializers.base import InitRecord, Initializer, Pending
@@ -33,6 +33,14 @@ TIME_TOLERANCE = 1e-9
 
 #: The filter's linearization choices (``FilterConfig.jacobians``).
 JACOBIANS = ("fej", "standard", "oc")
+
+
+@dataclass(frozen=True)
+class _Seen:
+    """A frame's own sighting of a landmark it committed (as a stored ``Sighting`` is)."""
+
+    t: float
+    z: float
 
 
 class TimeError(ValueError):
@@ -66,6 +74,13 @@ class FilterConfig:
     #: Bearing sigmas: a frame is iterated when the first re-linearized step moves a predicted
     #: bearing by more than this.
     iteration_threshold: float = 0.3
+    #: Every this many frames, re-solve the filter's information so far as a batch and reset the
+    #: state from it (``relinearize``: every measurement re-linearized at the current estimate,
+    #: as the causal optimum does); 0: never, the plain EKF. A prototype: its cost grows with
+    #: the run (docs/estimator.md, "Re-linearizing the past").
+    relinearize_every: int = 0
+    #: The bearings a re-solve uses (``relinearize.BEARINGS``): "fused", the filter's own.
+    relinearize_bearings: str = "fused"
 
     def validate(self) -> None:
         def positive(name, seq):
@@ -89,6 +104,12 @@ class FilterConfig:
         if not (isinstance(self.iterations, int) and 0 <= self.iterations <= 50):
             raise ValueError(f"iterations: must be an integer in [0, 50], got {self.iterations!r}")
         positive("iteration_threshold", [self.iteration_threshold])
+        if not (isinstance(self.relinearize_every, int) and not isinstance(self.relinearize_every, bool)
+                and self.relinearize_every >= 0):
+            raise ValueError(f"relinearize_every: must be an integer >= 0, got {self.relinearize_every!r}")
+        if self.relinearize_bearings not in relinearize.BEARINGS:
+            raise ValueError(f"relinearize_bearings: must be one of {', '.join(relinearize.BEARINGS)}, "
+                             f"got {self.relinearize_bearings!r}")
         if int(self.max_landmarks) < 1 or int(self.max_clones) < 0:
             raise ValueError("max_landmarks must be >= 1 and max_clones >= 0")
 
@@ -127,6 +148,10 @@ class EkfSlam:
         self.fej = config.jacobians in ("fej", "oc")
         self.oc = config.jacobians == "oc"
         self._prior_xv: np.ndarray | None = None  # vehicle before the last update (FEJ)
+        self.history: relinearize.History | None = None
+        if config.relinearize_every:
+            self._check_relinearizable()
+            self.history = relinearize.History()
 
     # --- prediction ----------------------------------------------------------------------------
     def predict(self, sample: Any, t_end: float | None = None) -> None:
@@ -162,6 +187,8 @@ class EkfSlam:
             self.counters["predict_rolled_back"] += 1
             raise StateError(f"prediction over {dt:.3f} s with inputs {sample} is not finite: rolled back")
         self._prior_xv = None
+        if self.history is not None:
+            self.history.motion(self.t, sample)
         self.t = t_end
 
     # --- update --------------------------------------------------------------------------------
@@ -194,7 +221,72 @@ class EkfSlam:
             raise
         self.state.commit()
         self.counters["frames"] += 1
+        if self.history is not None and isinstance(sample, BearingFrame):
+            self._record(sample, result, saved)
         return result
+
+    # --- re-linearizing the past (relinearize_every) ------------------------------------------
+    def _check_relinearizable(self) -> None:
+        if not isinstance(self.motion, ImuMotion) or set(self.updates) != {BearingFrame}:
+            raise ValueError("relinearize_every: needs the IMU as the motion input and camera bearings only")
+        if not hasattr(self.initializer, "candidates") or getattr(self.initializer, "feature_params", None) is not None:
+            raise ValueError("relinearize_every: needs a delayed initializer without early features")
+
+    def _record(self, frame: BearingFrame, result: FrameResult, saved) -> None:
+        """Keep what the frame gave the filter, and re-solve every ``relinearize_every`` frames."""
+        assert self.history is not None
+        obs = dict(frame.obs)
+        if frame.ranges:
+            self.history = None  # a range is not in the batch problem: stop re-solving, say so
+            self.counters["relinearize_off"] += 1
+            return
+        used = {s.source_id: obs[s.source_id] for s in result.statuses if s.kind == "landmark" and s.fused}
+        rejected = {s.source_id: obs[s.source_id] for s in result.statuses if s.kind == "landmark" and not s.fused}
+        before, candidates = saved[2], saved[1].candidates
+        committed = {}
+        for lid in self.landmarks.keys() - before.keys():
+            sightings = list(candidates[lid].stored) if lid in candidates else []
+            if lid in obs:
+                sightings.append(_Seen(self.t, obs[lid]))
+            committed[lid] = sightings
+        sigma = self.config.sigma_bearing if frame.sigma is None else frame.sigma
+        try:
+            self.history.frame(self.t, frame.pan, sigma, used, committed, self.state.x[:N_VEHICLE], obs, rejected)
+        except relinearize.RelinearizeError:
+            self.history = None
+            self.counters["relinearize_off"] += 1
+            return
+        if len(self.history.frames) % self.config.relinearize_every == 0:
+            self.relinearize()
+
+    def relinearize(self) -> bool:
+        """Replace the state by the batch solution of the filter's information so far
+        (``relinearize.solve``); on any failure the state is kept as it was. Returns whether it
+        was replaced."""
+        if self.history is None:
+            return False
+        st = self.state
+        clone_times = {s.clone: s.t for c in self.initializer.candidates.values() for s in c.stored
+                       if s.clone is not None}
+        blocks = {k: st.block(k) for k in st.keys()}
+        snap = st.snapshot()
+        try:
+            sol = relinearize.solve(self.history, self.t, st.x.copy(), blocks, self.landmarks, clone_times,
+                                    x0=np.array(self.config.x0), P0=np.diag(np.square(self.config.P0_sigma)),
+                                    imu_density=np.array(self.config.imu_density),
+                                    sigma_bearing=self.config.sigma_bearing,
+                                    bearings=self.config.relinearize_bearings)
+            st.load(sol.x, sol.P, blocks, sol.first, None)
+            st.check_health()
+        except (relinearize.RelinearizeError, *NUMERICAL_ERRORS):
+            st.restore(snap)
+            self.counters["relinearize_failed"] += 1
+            return False
+        for f, x in zip(self.history.frames, sol.states):
+            f.x = x
+        self._prior_xv = None
+        self.counters["relinearized"] += 1
+        return True
 
     def _save(self, with_state: bool = True, reuse=None, with_map: bool = True):
         """What an update changes; the state itself only if ``with_state`` (a frame uses the
@@ -222,6 +314,9 @@ class EkfSlam:
 
     def restore(self, snap) -> None:
         self.t, saved = snap[0], snap[1]
+        if self.history is not None:  # the history is not part of a snapshot: stop re-solving
+            self.history = None
+            self.counters["relinearize_off"] += 1
         # The counters are a history of what happened, not state: they survive a restore.
         self._restore((saved[0], copy.deepcopy(saved[1]), dict(saved[2]), saved[3], saved[4], self.counters))
 
@@ -237,6 +332,9 @@ class EkfSlam:
             raise ValueError(f"re-anchor sigmas must be {N_VEHICLE} finite values >= 0")
         if self.t is not None:
             self.initializer.shift_time(t - self.t)
+        if self.history is not None:  # the batch problem has one clock
+            self.history = None
+            self.counters["relinearize_off"] += 1
         self.state.inflate_vehicle(s)
         self._prior_xv = None
         self.t = t
