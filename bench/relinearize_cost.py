@@ -52,7 +52,7 @@ def history(n_landmarks: int, n_frames: int, per_frame: int, rng):
             front = np.flatnonzero(np.abs(z) < math.radians(70))
             near = front[np.argsort(np.hypot(*d[front].T))[:per_frame]]
             obs = {int(j): float(z[j] + SIGMA * rng.standard_normal()) for j in near}
-            h.frame(t, 0.0, SIGMA, obs, {}, x, obs, {})
+            h.frame(t, 0.0, SIGMA, obs, {}, x, obs, {}, {})
             truth.append(x.copy())
             k += 1
         x = vehicle.propagate(x, u, ti - t, jacobians=False)

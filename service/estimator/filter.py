@@ -249,9 +249,14 @@ class EkfSlam:
             if lid in obs:
                 sightings.append(_Seen(self.t, obs[lid]))
             committed[lid] = sightings
+        # A candidate gone without a landmark whose rows were fused was marginalized into the poses.
+        marginalized_rows = {s.source_id for s in result.statuses if s.kind == "stored" and s.fused}
+        marginalized = {lid: list(c.stored) for lid, c in candidates.items()
+                        if lid in marginalized_rows and lid not in self.landmarks and lid not in self.initializer.candidates}
         sigma = self.config.sigma_bearing if frame.sigma is None else frame.sigma
         try:
-            self.history.frame(self.t, frame.pan, sigma, used, committed, self.state.x[:N_VEHICLE], obs, rejected)
+            self.history.frame(self.t, frame.pan, sigma, used, committed, self.state.x[:N_VEHICLE], obs, rejected,
+                               marginalized)
         except relinearize.RelinearizeError:
             self.history = None
             self.counters["relinearize_off"] += 1

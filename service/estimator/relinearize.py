@@ -24,10 +24,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse.linalg import splu
 
 from ..samples import BearingFrame, ImuSample
-from . import smoother
 from .angles import wrap
 from .vehicle import N_VEHICLE, POSE
 
@@ -72,6 +70,9 @@ class History:
         self.imu: list[ImuSample] = []
         self.frames: list[Keyframe] = []
         self._index: dict[float, int] = {}  # frame time -> keyframe
+        #: Candidates the initializer marginalized into the poses (never mapped): their stored
+        #: bearings are in the batch as landmarks that the reset marginalizes out again.
+        self.marginalized: set[int] = set()
 
     def motion(self, t_start: float, sample: ImuSample) -> None:
         """A prediction from ``t_start`` with ``sample`` (which may be used over two steps, to a
@@ -83,16 +84,18 @@ class History:
 
     def frame(self, t: float, pan: float, sigma: float, used: dict[int, float],
               committed: dict[int, list], x_after: np.ndarray, seen: dict[int, float],
-              rejected: dict[int, float]) -> None:
+              rejected: dict[int, float], marginalized: dict[int, list]) -> None:
         """A frame the filter committed at its time ``t``: ``used``, the bearings of mapped
         landmarks it fused; ``committed``, per landmark mapped by this frame, the sightings
         (``t``, ``z``) its initializer entered it from (this frame's or earlier ones'); ``seen``,
-        every bearing of the frame; ``rejected``, the mapped landmarks' bearings it gated out."""
+        every bearing of the frame; ``rejected``, the mapped landmarks' bearings it gated out;
+        ``marginalized``, per candidate marginalized by this frame, its stored sightings."""
         k = len(self.frames)
         self.frames.append(Keyframe(float(t), float(pan), float(sigma), dict(used), dict(seen), dict(rejected),
                                     x_after.copy()))
         self._index[float(t)] = k
-        for lid, sightings in committed.items():
+        self.marginalized.update(marginalized)
+        for lid, sightings in (*committed.items(), *marginalized.items()):
             for s in sightings:
                 i = self._index.get(float(s.t))
                 if i is None:
@@ -140,6 +143,12 @@ def solve(history: History, t: float, x: np.ndarray, blocks: dict, landmarks: di
     it was cloned at. Every block must be one or the other. ``bearings``: see ``BEARINGS``."""
     if bearings not in BEARINGS:
         raise ValueError(f"bearings: must be one of {', '.join(BEARINGS)}, got {bearings!r}")
+    # Imported here: the smoother brings scipy.stats (30 MB resident), which a service that
+    # never re-solves must not pay for (tests/estimator/test_marginalize.py).
+    from scipy.sparse.linalg import splu
+
+    from . import smoother
+
     if not history.frames or history.t0 is None:
         raise RelinearizeError("no frame yet")
     key_of = {key: lid for lid, key in landmarks.items()}
@@ -147,7 +156,8 @@ def solve(history: History, t: float, x: np.ndarray, blocks: dict, landmarks: di
         if key not in key_of and key not in clone_times:
             raise RelinearizeError(f"block {key!r} is neither a mapped landmark nor a held clone")
     mapped = set(landmarks)
-    frames = [BearingFrame(f.t, f.pan, tuple((lid, z) for lid, z in _bearings(f, bearings).items() if lid in mapped),
+    used = mapped | history.marginalized
+    frames = [BearingFrame(f.t, f.pan, tuple((lid, z) for lid, z in _bearings(f, bearings).items() if lid in used),
                            f.sigma)
               for f in history.frames]
     starts = [np.asarray(x0, dtype=float)] + [f.x for f in history.frames]
