@@ -36,6 +36,8 @@ in-place changes (the vehicle rows, appended blocks) are journalled.
 from __future__ import annotations
 
 import bisect
+import functools
+import itertools
 from dataclasses import dataclass, field
 from typing import Hashable
 
@@ -153,6 +155,37 @@ def fill_upper(P: np.ndarray, vehicle_rows: np.ndarray) -> None:
     P[:N_VEHICLE] = vehicle_rows
 
 
+#: Runs of at least this many consecutive indices are read from the stored triangle as one
+#: block (a few numpy calls) instead of one copy per index.
+RUN_BLOCK = 3
+
+
+def _runs(idx: list[int]) -> list[tuple[int, int, int]]:
+    """The runs of consecutive indices in ``idx`` at or beyond the vehicle's:
+    ``(position in idx, first index, length)``."""
+    runs: list[tuple[int, int, int]] = []
+    k0 = i0 = size = -1
+    for k, i in enumerate(idx):
+        if i < N_VEHICLE:
+            continue
+        if k == k0 + size and i == i0 + size:
+            size += 1
+            continue
+        if size > 0:
+            runs.append((k0, i0, size))
+        k0, i0, size = k, i, 1
+    if size > 0:
+        runs.append((k0, i0, size))
+    return runs
+
+
+@functools.lru_cache(maxsize=64)
+def _lower_mask(size: int) -> np.ndarray:
+    """``i >= j`` over a ``size x size`` block: where a diagonal block's stored lower triangle
+    holds the element."""
+    return np.tri(size, dtype=bool)
+
+
 @dataclass(slots=True)
 class _Transaction:
     n: int
@@ -239,10 +272,19 @@ class State:
     def _rows(self, idx: np.ndarray) -> np.ndarray:
         """``P[idx, :]`` (k x n, a copy) of the stored triangle, as it stands."""
         n = self.n
-        out = self._P[idx, :n]
-        for k, i in enumerate(idx.tolist()):
-            if i >= N_VEHICLE:
-                out[k, i + 1 : n] = self._P[i + 1 : n, i]
+        P = self._P
+        out = P[idx, :n]  # right at the vehicle rows and at and left of each row's diagonal
+        # Right of the diagonal, from the stored columns: one block per run of consecutive
+        # indices (a candidate's clones: 48 rows), not one copy per row.
+        for k, i, size in _runs(idx.tolist()):
+            if size < RUN_BLOCK:
+                for j in range(i, i + size):
+                    out[k + j - i, j + 1 : n] = P[j + 1 : n, j]
+            else:
+                e = i + size
+                out[k : k + size, e:n] = P[e:n, i:e].T
+                d = P[i:e, i:e]
+                out[k : k + size, i:e] = np.where(_lower_mask(size), d, d.T)
         return out
 
     def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
@@ -423,15 +465,14 @@ class State:
             self.n = m
             self._relayout(cap)
         self.n = m
-        removed = {k for k, _ in gone}
-        for k in removed:
+        for k, _ in gone:
             del self._blocks[k]
             del self._first[k]
         # Blocks are replaced, never changed in place: a transaction keeps the old ones. They
         # are kept in offset order (appended at the end, never reordered), so only the last ones,
         # after the lowest removed, move: O(blocks moved), not O(map).
         offsets = [g.offset for _, g in gone]
-        shifts = np.cumsum([g.size for _, g in gone]).tolist()
+        shifts = list(itertools.accumulate(g.size for _, g in gone))
         lowest = offsets[0]
         moved = []
         for k in reversed(self._blocks):

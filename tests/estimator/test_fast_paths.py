@@ -9,7 +9,7 @@ import pytest
 
 from service.estimator import state as state_mod
 from service.estimator.filter import EkfSlam, FilterConfig
-from service.estimator.initializers import make_initializer
+from service.estimator.initializers import delayed, make_initializer
 from service.estimator.state import State, StateError, lower_downdate
 from service.estimator.triangulation import intersect
 from service.estimator.vehicle import N_VEHICLE, POSE
@@ -56,6 +56,7 @@ def test_every_reader_sees_the_symmetric_covariance_the_upper_triangle_is_never_
     np.testing.assert_array_equal(st.P, P)
     for cols in ([0, 3, 40, 41, 160], [3, 4, 5, 6, 7, 90, *range(100, 112), 164]):  # runs of columns
         np.testing.assert_array_equal(st.columns(cols), P[:, cols])
+        np.testing.assert_array_equal(st._rows(np.array(cols)), P[cols])  # augment's rows
     idx = np.array([[1, 7, 8, 100], [150, 3, 20, 21]])
     np.testing.assert_array_equal(st.sub_covs(idx), np.stack([P[np.ix_(i, i)] for i in idx]))
     np.testing.assert_array_equal(st.cov(("b", 30)), P[65:67, 65:67])
@@ -346,3 +347,18 @@ def test_blocks_stay_in_offset_order_and_tile_the_state_through_removals_and_app
             assert st.block(key).offset == offset, (step, key)
             offset += st.block(key).size
         assert offset == st.n
+
+
+def test_the_direct_lapack_qr_and_inverse_give_numpys_digits():
+    rng = np.random.default_rng(5)
+    for m in (2, 3, 5, 17, 33):
+        for scale in (1e-3, 1.0, 1e3):
+            A = rng.standard_normal((m, 2)) * scale
+            Q, R = np.linalg.qr(A, mode="complete")
+            Qd, Rd = delayed.qr_complete(A)
+            np.testing.assert_array_equal(Qd, Q)
+            assert Qd.flags.c_contiguous  # as numpy's: the products of Q take the same BLAS paths
+            np.testing.assert_array_equal(Rd, R[:2])
+            np.testing.assert_array_equal(delayed.inverse(Rd), np.linalg.inv(R[:2]))
+    with pytest.raises(np.linalg.LinAlgError):
+        delayed.inverse(np.zeros((2, 2)))

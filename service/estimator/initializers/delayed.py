@@ -31,6 +31,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg.lapack import dgeqrf, dgesv, dorgqr
 from scipy.special import gammaincinv
 
 from ..angles import wrap
@@ -571,7 +572,7 @@ class DelayedInitializer(Initializer):
         idx = pose_idx.reshape(-1)
         H_p = np.zeros((n, 3 * n))
         H_p.reshape(n, n, 3)[np.arange(n), np.arange(n)] = Z_pose * w[:, None]
-        Q, _ = np.linalg.qr(Z_l * w[:, None], mode="complete")
+        Q, _ = qr_complete(Z_l * w[:, None])
         Q2 = Q[:, 2:]
         H_null, nu_null = Q2.T @ H_p, Q2.T @ (innovations * w)
         S = H_null @ port.sub_cov(idx) @ H_null.T + np.eye(n - 2)
@@ -669,8 +670,8 @@ class DelayedInitializer(Initializer):
         H_l = Z_l * w[:, None]
         Z_pose_w = Z_pose * w[:, None]  # H_p: block-diagonal, row i the whitened Z_pose of pose i
         nu = innovations * w
-        Q, R = np.linalg.qr(H_l, mode="complete")
-        R_inv = np.linalg.inv(R[:2])  # R is upper triangular
+        Q, R = qr_complete(H_l)
+        R_inv = inverse(R)  # R is upper triangular
         # Q^T H_p, column block i = Q[i]^T Z_pose_w[i] (the only non-zero row of H_p there).
         QH_p = (Q.T[:, :, None] * Z_pose_w[None, :, :]).reshape(n, 3 * n)
         port.add_block(key, point + R_inv @ (Q[:, :2].T @ nu), idx, -R_inv @ QH_p[:2], R_inv @ R_inv.T, first=point)
@@ -737,6 +738,32 @@ def chi2_quantile(p: float, dof: int) -> float:
     """``scipy.stats.chi2.ppf(p, dof)``, the same arithmetic (scipy's own ``_ppf``), without
     importing scipy.stats: that import alone is 30 MB of the service's resident memory."""
     return float(2.0 * gammaincinv(dof / 2.0, p))
+
+
+def qr_complete(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.qr(A, mode="complete")`` of a tall ``A`` (m x k), ``R`` as its k x k top: the
+    same LAPACK calls (``dgeqrf``, ``dorgqr``; the same digits, tested) without the wrapper's
+    overhead, which cost more than the factorization of a candidate's 17 x 2 rays."""
+    m, k = A.shape
+    qr, tau, _, info = dgeqrf(A)
+    if info != 0:
+        raise np.linalg.LinAlgError("qr: dgeqrf failed")
+    a = np.zeros((m, m), order="F")
+    a[:, :k] = qr
+    Q, _, info = dorgqr(a, tau, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError("qr: dorgqr failed")
+    # C order, as numpy returns it: the products of Q then take the same BLAS paths (digits).
+    return np.ascontiguousarray(Q), np.triu(qr[:k])
+
+
+def inverse(A: np.ndarray) -> np.ndarray:
+    """``np.linalg.inv(A)``: the same LAPACK call (``dgesv`` on the identity; the same digits,
+    tested) at a fifth of the wrapper's cost."""
+    _, _, X, info = dgesv(A, np.eye(A.shape[0]))
+    if info != 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return X
 
 
 def _index(stored: list[Sighting], s: Sighting) -> int:
