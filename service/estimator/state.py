@@ -287,14 +287,16 @@ class State:
                 out[k : k + size, i:e] = np.where(_lower_mask(size), d, d.T)
         return out
 
-    def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
-        """Covariance elements at index arrays ``I``, ``J`` (broadcast): the storage's, less the
-        deferred change's."""
+    def _symmetric_block(self, idx: np.ndarray) -> np.ndarray:
+        """The covariance among the indices ``idx`` (..., m), as (..., m, m): the storage's, less
+        the deferred change's (``W[idx]`` gathered once: a gather per side cost twice as much)."""
+        I, J = idx[..., :, None], idx[..., None, :]
         row = np.where(I < N_VEHICLE, I, np.maximum(I, J))
         out = self._P[row, I + J - row]
         W = self._pending
         if W is not None:
-            out -= (W[I] * W[J]).sum(axis=-1)
+            Wi = W[idx]
+            out -= (Wi[..., :, None, :] * Wi[..., None, :, :]).sum(axis=-1)
         return out
 
     @property
@@ -345,7 +347,7 @@ class State:
         if any(b.size != size for b in blocks):
             raise StateError("means_covs: blocks of different sizes")
         idx = np.array([b.offset for b in blocks], dtype=np.intp).reshape(-1, 1) + np.arange(size)
-        return self._x[idx], self._symmetric_at(idx[:, :, None], idx[:, None, :])
+        return self._x[idx], self._symmetric_block(idx)
 
     def sub_cov(self, idx) -> np.ndarray:
         """The joint covariance of the states ``idx`` (a copy); applies pending prediction only
@@ -353,14 +355,14 @@ class State:
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._symmetric_at(idx[:, None], idx[None, :])
+        return self._symmetric_block(idx)
 
     def sub_covs(self, idx) -> np.ndarray:
         """``sub_cov`` of each row of ``idx`` (k, m), as one (k, m, m) array of copies."""
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._symmetric_at(idx[:, :, None], idx[:, None, :])
+        return self._symmetric_block(idx)
 
     # --- prediction --------------------------------------------------------------------------
     def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:

@@ -142,14 +142,18 @@ class Candidate:
 @dataclass(slots=True)
 class _PairArrays:
     """The pairs scored together (``DelayedInitializer._pairs``), stacked; a ``PairEstimate``
-    is one of them, read from here when asked."""
+    is one of them, read from here when asked (its point computed then)."""
 
     idx: np.ndarray  # (k, 6) the state indices [psi_a, x_a, y_a, psi_b, x_b, y_b]
     G: np.ndarray  # (k, 2, 6) dL/d(those states)
     noise: np.ndarray  # (k, 2, 2)
     cov: np.ndarray  # (k, 2, 2)
     cov_relative: np.ndarray  # (k, 2, 2)
-    points: np.ndarray  # (k, 2)
+    start: np.ndarray  # (k, 2) the first camera's position
+    ray: np.ndarray  # (k, 2) r1 [cos th1, sin th1]: the point is start + ray
+
+    def point(self, i: int) -> np.ndarray:
+        return self.start[i] + self.ray[i]
 
 
 class PairEstimate:
@@ -181,7 +185,7 @@ class PairEstimate:
     def ix(self) -> Intersection:
         if self._ix is None:
             G = self._arrays.G[self._i]
-            self._ix = Intersection(self._arrays.points[self._i], self.r1, self.r2, self.parallax,
+            self._ix = Intersection(self._arrays.point(self._i), self.r1, self.r2, self.parallax,
                                     G[:, 1:3], G[:, 0], G[:, 4:6], G[:, 3])
         return self._ix
 
@@ -464,7 +468,12 @@ class DelayedInitializer(Initializer):
         ``triangulation.intersect`` and ``G_x P6 G_x^T + noise`` vectorized over the pairs."""
         if not pairs:
             return []
-        idx = np.array([self._pose_idx(port, a) + self._pose_idx(port, b) for a, b in pairs], dtype=np.intp)
+        pose_of: dict[int, tuple] = {}  # a sighting's pose indices, looked up once
+        for a, b in pairs:
+            for s in (a, b):
+                if id(s) not in pose_of:
+                    pose_of[id(s)] = self._pose_idx(port, s)
+        idx = np.array([pose_of[id(a)] + pose_of[id(b)] for a, b in pairs], dtype=np.intp)
         X = port.x[idx]  # (k, 6): [psi_a, x_a, y_a, psi_b, x_b, y_b]
         ab = np.array([(a.pan + a.z, b.pan + b.z, a.sigma, b.sigma) for a, b in pairs])
         th1, th2 = X[:, 0] + ab[:, 0], X[:, 3] + ab[:, 1]
@@ -476,13 +485,13 @@ class DelayedInitializer(Initializer):
         r1 = (dx * s2 - dy * c2) / sn
         r2 = (dx * s1 - dy * c1) / sn
         k = len(pairs)
-        G = np.empty((k, 2, 6))  # dL/d[psi_a, x_a, y_a, psi_b, x_b, y_b]
-        G[:, 0, 0], G[:, 1, 0] = r1 * c2 / sn, r1 * s2 / sn  # L_th1 = r1 u2 / s
-        G[:, 0, 1], G[:, 0, 2] = -c2 * s1 / sn, c2 * c1 / sn  # L_p1 = u2 n1^T / s
-        G[:, 1, 1], G[:, 1, 2] = -s2 * s1 / sn, s2 * c1 / sn
-        G[:, 0, 3], G[:, 1, 3] = -r2 * c1 / sn, -r2 * s1 / sn  # L_th2 = -r2 u1 / s
-        G[:, 0, 4], G[:, 0, 5] = c1 * s2 / sn, -c1 * c2 / sn  # L_p2 = -u1 n2^T / s
-        G[:, 1, 4], G[:, 1, 5] = s1 * s2 / sn, -s1 * c2 / sn
+        # dL/d[psi_a, x_a, y_a, psi_b, x_b, y_b], each entry a product of two of these over sn:
+        # L_th1 = r1 u2 / s, L_p1 = u2 n1^T / s, L_th2 = -r2 u1 / s, L_p2 = -u1 n2^T / s.
+        V = np.stack([r1, c1, s1, c2, s2, -r2, -c1, -s1, -c2, -s2], axis=1)
+        G = np.empty((k, 12))  # C order, as the products below need for their digits
+        np.multiply(V[:, _G_LEFT], V[:, _G_RIGHT], out=G)
+        G /= sn[:, None]
+        G = G.reshape(k, 2, 6)
         P6 = port.sub_covs(idx)  # (k, 6, 6)
         L_th1, L_th2 = G[:, :, 0], G[:, :, 3]
         va, vb = ab[:, 2] ** 2, ab[:, 3] ** 2
@@ -495,8 +504,7 @@ class DelayedInitializer(Initializer):
         cov_relative = G_rel @ P6 @ G_rel.transpose(0, 2, 1) + noise
         var_alpha = P6[:, 0, 0] + P6[:, 3, 3] - 2.0 * P6[:, 0, 3] + va + vb
         sigma_alpha = np.sqrt(np.maximum(var_alpha, 0.0))
-        points = np.stack([X[:, 1] + r1 * c1, X[:, 2] + r1 * s1], axis=1)
-        arrays = _PairArrays(idx, G, noise, cov, cov_relative, points)
+        arrays = _PairArrays(idx, G, noise, cov, cov_relative, X[:, 1:3], r1[:, None] * V[:, 1:3])
         score = cov_relative[:, 0, 0] + cov_relative[:, 1, 1]
         # Scalars converted once for all pairs (per-element numpy indexing costs more).
         scalars = zip(ok.tolist(), wrap(th2 - th1).tolist(), r1.tolist(), r2.tolist(), sigma_alpha.tolist(),
@@ -725,6 +733,11 @@ class DelayedInitializer(Initializer):
             return None
         return np.array([Lx, Ly])
 
+
+#: A pair's ``G`` (2 x 6, row-major) as products of ``_pairs``' factors ``V`` = [r1, c1, s1, c2,
+#: s2, -r2, -c1, -s1, -c2, -s2]: entry j is ``V[_G_LEFT[j]] * V[_G_RIGHT[j]] / sn``.
+_G_LEFT = np.array([0, 8, 3, 5, 1, 6, 0, 9, 4, 5, 2, 7])
+_G_RIGHT = np.array([3, 2, 1, 1, 4, 3, 4, 2, 1, 2, 4, 3])
 
 #: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
 RAY_ITERATIONS = 10
