@@ -260,10 +260,20 @@ class State:
         self.flush()
         n = self.n
         cols = np.asarray(cols, dtype=np.intp)
-        out = self._P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
-        for k, c in enumerate(cols.tolist()):
-            if c > N_VEHICLE:
-                out[N_VEHICLE:c, k] = self._P[c, N_VEHICLE:c]
+        P = self._P
+        out = P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
+        # Above the diagonal, from the stored rows: one block per run of consecutive columns (a
+        # candidate's clones: 48 columns), not one copy per column.
+        for k, c, size in _runs(cols.tolist()):
+            if size < RUN_BLOCK:
+                for j in range(c, c + size):
+                    if j > N_VEHICLE:
+                        out[N_VEHICLE:j, k + j - c] = P[j, N_VEHICLE:j]
+            else:
+                e = c + size
+                out[N_VEHICLE:c, k : k + size] = P[c:e, N_VEHICLE:c].T
+                d = P[c:e, c:e]
+                out[c:e, k : k + size] = np.where(_lower_mask(size), d, d.T)
         W = self._pending
         if W is not None:
             out -= W @ W[cols].T
