@@ -691,45 +691,45 @@ class DelayedInitializer(Initializer):
         within ``[r_min, r_max]``. The point is 2-D: each step solves its 2x2 normal equations
         in closed form (numpy's ``solve`` cost more than the rest of a step)."""
         poses = port.x[np.array([self._pose_idx(port, s) for s in sights], dtype=np.intp)]
-        px, py = poses[:, 1], poses[:, 2]
+        cams = poses[:, 1:].T.copy()  # (2, k): the cameras' positions
         rays = poses[:, 0] + np.array([s.pan + s.z for s in sights])
         w2 = np.array([1.0 / s.sigma**2 for s in sights])
 
         def residuals(Lx, Ly):
-            dx, dy = Lx - px, Ly - py
-            return wrap(rays - np.arctan2(dy, dx)), dx, dy
+            d = np.array([[Lx], [Ly]]) - cams  # (2, k): [dx, dy] of each ray
+            return wrap(rays - np.arctan2(d[1], d[0])), d
 
         Lx, Ly = float(start[0]), float(start[1])
-        r, dx, dy = residuals(Lx, Ly)
+        r, d = residuals(Lx, Ly)
         cost = float(w2 @ (r * r))
-        Z_l = np.empty((2, len(sights)))  # d bearing / d L, one column per ray
         for _ in range(RAY_ITERATIONS):
-            q = dx * dx + dy * dy
-            np.negative(dy, out=Z_l[0])
-            Z_l[1] = dx
-            Z_l /= q
-            Z_lw = Z_l * w2
-            (a, b), (_, c) = (Z_lw @ Z_l.T).tolist()
-            gx, gy = (Z_lw @ r).tolist()
+            q = np.add.reduce(d * d)  # dx^2 + dy^2
+            # d bearing / d L = [-dy, dx] / q, one column per ray; the signs are applied to the
+            # sums below (exact), so one division makes it.
+            Z = d[::-1] / q
+            Z_w = Z * w2
+            (a, b), (_, c) = (Z_w @ Z.T).tolist()
+            gx, gy = (Z_w @ r).tolist()
+            b, gx = -b, -gx
             det = a * c - b * b
             if not (det > 0.0 and math.isfinite(det)):  # parallel rays: no point
                 return None
             sx, sy = (c * gx - b * gy) / det, (a * gy - b * gx) / det
             for _ in range(6):  # halve a step that does not lower the cost
-                r_new, dx_new, dy_new = residuals(Lx + sx, Ly + sy)
+                r_new, d_new = residuals(Lx + sx, Ly + sy)
                 cost_new = float(w2 @ (r_new * r_new))
                 if cost_new <= cost:
                     break
                 sx, sy = 0.5 * sx, 0.5 * sy
             else:
                 break
-            Lx, Ly, r, dx, dy, cost = Lx + sx, Ly + sy, r_new, dx_new, dy_new, cost_new
+            Lx, Ly, r, d, cost = Lx + sx, Ly + sy, r_new, d_new, cost_new
             if math.hypot(sx, sy) < 1e-6 * math.sqrt(float(q.min())):
                 break
-        dist = np.hypot(dx, dy)
+        dist = np.hypot(d[0], d[1])
         p = self.params
-        if not (math.isfinite(Lx) and math.isfinite(Ly) and np.all(np.abs(r) < math.pi / 2)
-                and np.all(dist >= p.r_min) and np.all(dist <= p.r_max)):
+        if not (math.isfinite(Lx) and math.isfinite(Ly) and float(np.abs(r).max()) < math.pi / 2
+                and float(dist.min()) >= p.r_min and float(dist.max()) <= p.r_max):
             return None
         return np.array([Lx, Ly])
 
