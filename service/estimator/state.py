@@ -442,10 +442,6 @@ class State:
         if not gone:
             return
         self.flush()
-        # The deferred change first: the removal then moves only the rows after the first block
-        # removed (a delayed landmark's clones are near the end), where carrying W through it
-        # would make it the transaction's first rewrite, a gather of the whole triangle.
-        self._settle()
         n = self.n
         # The kept index ranges, in order.
         keep, start = [], 0
@@ -468,11 +464,29 @@ class State:
         # Row blocks of the stored triangle gathered in order: a new row is never below its old
         # one, and each block's source is copied out before it is written, so this holds in
         # place too, where the rows before the first removed block stay as they are.
-        first = gone[0][1].offset if src is dst else 0
-        for r0 in range(first, m, PACK_BLOCK):
+        first = gone[0][1].offset
+        W, self._pending = self._pending, None
+        if W is None:
+            start = first if src is dst else 0
+        else:
+            # The deferred change is applied in the same pass, to the kept states only: the
+            # rows before the first removed block downdated where they are (into the other
+            # storage if this is the transaction's first rewrite), the rows after it as they
+            # are gathered. A delayed landmark's clones are near the end: at 25 landmarks the
+            # downdate then covers 57 of 105 states.
+            lower_downdate(src[:first, :first], W[:first], dst[:first, :first])
+            W = W[kept]
+            start = first
+        for r0 in range(start, m, PACK_BLOCK):
             r1 = min(m, r0 + PACK_BLOCK)
-            dst[r0:r1, :r1] = src[np.ix_(kept[r0:r1], kept[:r1])]
-        dst[:N_VEHICLE, :m] = src[:N_VEHICLE, kept]
+            block = src[np.ix_(kept[r0:r1], kept[:r1])]
+            if W is not None:
+                block -= W[r0:r1] @ W[:r1].T
+            dst[r0:r1, :r1] = block
+        if W is None:
+            dst[:N_VEHICLE, :m] = src[:N_VEHICLE, kept]
+        else:  # the vehicle rows from their columns, as _settle makes them
+            dst[:N_VEHICLE, N_VEHICLE:m] = dst[N_VEHICLE:m, :N_VEHICLE].T
         if src is dst and cap != self._cap:
             self.n = m
             self._relayout(cap)
