@@ -38,7 +38,8 @@ def absolute_ray(psi: float, pan: float, z: float) -> float:
 
 
 def predict_many(poses, landmarks, pans, jacobians: bool = True):
-    """``predict`` of k bearings at once: ``poses`` (k, 3), ``landmarks`` (k, 2), ``pans`` (k,).
+    """``predict`` of k bearings at once: ``poses`` (k, 3), ``landmarks`` (k, 2) (or (1, 2): one
+    point seen from every pose), ``pans`` (k,).
 
     Returns ``z`` (k,) and, if asked, ``(Z_pose, Z_l)`` as (k, 3) and (k, 2) arrays; every value
     is bit for bit the one ``predict`` gives (the angles go through ``math.atan2`` one by one:

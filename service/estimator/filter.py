@@ -333,13 +333,16 @@ class EkfSlam:
         pose_idx = np.array(idx_list, dtype=np.intp).reshape(k, 3)
         pans = np.asarray(pans, dtype=float)
         poses = x[pose_idx]
-        z_hat = bearing.predict_many(poses, np.broadcast_to(lm, (k, 2)), pans, jacobians=False)
+        # The one point as a (1, 2) row: it broadcasts against the poses (np.broadcast_to's
+        # call cost more than the arithmetic).
+        lm_row, lm_lin_row = np.reshape(lm, (1, 2)), np.reshape(lm_lin, (1, 2))
+        z_hat = bearing.predict_many(poses, lm_row, pans, jacobians=False)
         pose_lin = np.array(lin_list).reshape(k, 3)
         if self.oc:
-            Z_pose, Z_l = bearing.jacobians_many(poses, np.broadcast_to(lm, (k, 2)))
+            Z_pose, Z_l = bearing.jacobians_many(poses, lm_row)
             Z_pose, Z_l = observability.constrain(Z_pose, Z_l, pose_lin, np.broadcast_to(lm_lin, (k, 2)))
         else:
-            Z_pose, Z_l = bearing.jacobians_many(pose_lin, np.broadcast_to(lm_lin, (k, 2)))
+            Z_pose, Z_l = bearing.jacobians_many(pose_lin, lm_lin_row)
         return pose_idx, Z_pose, Z_l, wrap(np.asarray(zs, dtype=float) - z_hat)
 
     def vehicle_linearization_point(self) -> np.ndarray:
