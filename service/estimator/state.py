@@ -156,34 +156,60 @@ def fill_upper(P: np.ndarray, vehicle_rows: np.ndarray) -> None:
 
 
 #: Runs of at least this many consecutive indices are read from the stored triangle as one
-#: block (a few numpy calls) instead of one copy per index.
-RUN_BLOCK = 3
+#: block (a few numpy calls) instead of one copy per index (which costs less for short runs).
+RUN_BLOCK = 8
 
 
 def _runs(idx: list[int]) -> list[tuple[int, int, int]]:
     """The runs of consecutive indices in ``idx`` at or beyond the vehicle's:
     ``(position in idx, first index, length)``."""
     runs: list[tuple[int, int, int]] = []
-    k0 = i0 = size = -1
+    k0 = i0 = prev = -2
     for k, i in enumerate(idx):
-        if i < N_VEHICLE:
-            continue
-        if k == k0 + size and i == i0 + size:
-            size += 1
-            continue
-        if size > 0:
-            runs.append((k0, i0, size))
-        k0, i0, size = k, i, 1
-    if size > 0:
-        runs.append((k0, i0, size))
+        if i != prev + 1:
+            if prev >= N_VEHICLE:
+                runs.append(_run(k0, i0, prev))
+            k0, i0 = k, i
+        prev = i
+    if prev >= N_VEHICLE:
+        runs.append(_run(k0, i0, prev))
     return runs
 
 
+def _long_runs(idx: np.ndarray) -> list[tuple[int, int, int]]:
+    """``_runs`` of at least ``RUN_BLOCK`` indices, in order."""
+    if idx.size < RUN_BLOCK:
+        return []
+    return [r for r in _runs(idx.tolist()) if r[2] >= RUN_BLOCK]
+
+
+def _tail_run(idx: list[int]) -> tuple[int, int, int]:
+    """The run of consecutive indices (beyond the vehicle's) that ends ``idx``, if at least
+    ``RUN_BLOCK`` long: ``(position, first index, length)``, else ``(len(idx), 0, 0)``. O(1)
+    when there is none."""
+    K, L = len(idx), RUN_BLOCK
+    last = idx[-1] if K else 0
+    if K < L or last - idx[K - L] != L - 1 or idx[K - L] < N_VEHICLE:
+        return K, 0, 0
+    k = K - 1
+    while k > 0 and idx[k - 1] == idx[k] - 1 and idx[k - 1] >= N_VEHICLE:
+        k -= 1
+    if K - k < L:  # the ends only looked like a run (unsorted indices)
+        return K, 0, 0
+    return k, idx[k], K - k
+
+
+def _run(k0: int, i0: int, last: int) -> tuple[int, int, int]:
+    """The run of indices ``i0..last`` at positions from ``k0``, without its vehicle indices."""
+    skip = max(0, N_VEHICLE - i0)
+    return k0 + skip, i0 + skip, last - i0 - skip + 1
+
+
 @functools.lru_cache(maxsize=64)
-def _lower_mask(size: int) -> np.ndarray:
-    """``i >= j`` over a ``size x size`` block: where a diagonal block's stored lower triangle
-    holds the element."""
-    return np.tri(size, dtype=bool)
+def _upper_mask(size: int) -> np.ndarray:
+    """``i < j`` over a ``size x size`` block: where a diagonal block's element is read from
+    its transposed place in the stored lower triangle."""
+    return ~np.tri(size, dtype=bool)
 
 
 @dataclass(slots=True)
@@ -262,21 +288,25 @@ class State:
         cols = np.asarray(cols, dtype=np.intp)
         P = self._P
         out = P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
-        # Above the diagonal, from the stored rows: one block per run of consecutive columns (a
-        # candidate's clones: 48 columns), not one copy per column.
-        for k, c, size in _runs(cols.tolist()):
-            if size < RUN_BLOCK:
-                for j in range(c, c + size):
-                    if j > N_VEHICLE:
-                        out[N_VEHICLE:j, k + j - c] = P[j, N_VEHICLE:j]
-            else:
-                e = c + size
-                out[N_VEHICLE:c, k : k + size] = P[c:e, N_VEHICLE:c].T
-                d = P[c:e, c:e]
-                out[c:e, k : k + size] = np.where(_lower_mask(size), d, d.T)
+        # Above the diagonal, from the stored rows: one copy per column, but one block for a run
+        # of consecutive columns at the end (a candidate's clones, the newest blocks, in the
+        # sorted columns of its rays: 48 of 51). Looking for runs elsewhere cost more than it
+        # saved on a frame's landmarks.
+        lst = cols.tolist()
+        k_run, c_run, size = _tail_run(lst)
+        for k in range(k_run):
+            c = lst[k]
+            if c > N_VEHICLE:
+                out[N_VEHICLE:c, k] = P[c, N_VEHICLE:c]
+        if size:
+            e = c_run + size
+            out[N_VEHICLE:c_run, k_run:] = P[c_run:e, N_VEHICLE:c_run].T
+            np.copyto(out[c_run:e, k_run:], P[c_run:e, c_run:e].T, where=_upper_mask(size))
         W = self._pending
         if W is not None:
-            out -= W @ W[cols].T
+            # (W W[cols]^T) formed transposed: in the Fortran order of ``out`` (a gather of
+            # columns), whose subtraction then runs along memory; the same products and sums.
+            out -= (W[cols] @ W.T).T
         return out
 
     def _rows(self, idx: np.ndarray) -> np.ndarray:
@@ -284,17 +314,23 @@ class State:
         n = self.n
         P = self._P
         out = P[idx, :n]  # right at the vehicle rows and at and left of each row's diagonal
-        # Right of the diagonal, from the stored columns: one block per run of consecutive
-        # indices (a candidate's clones: 48 rows), not one copy per row.
-        for k, i, size in _runs(idx.tolist()):
-            if size < RUN_BLOCK:
-                for j in range(i, i + size):
-                    out[k + j - i, j + 1 : n] = P[j + 1 : n, j]
-            else:
+        # Right of the diagonal, from the stored columns: one block per long run of consecutive
+        # indices (a candidate's clones: 48 rows), one copy per other row.
+        runs = _long_runs(idx)
+        lst = idx.tolist()
+        k = 0
+        while k < len(lst):
+            if runs and k == runs[0][0]:
+                _, i, size = runs.pop(0)
                 e = i + size
                 out[k : k + size, e:n] = P[e:n, i:e].T
-                d = P[i:e, i:e]
-                out[k : k + size, i:e] = np.where(_lower_mask(size), d, d.T)
+                np.copyto(out[k : k + size, i:e], P[i:e, i:e].T, where=_upper_mask(size))
+                k += size
+                continue
+            i = lst[k]
+            if i >= N_VEHICLE:
+                out[k, i + 1 : n] = P[i + 1 : n, i]
+            k += 1
         return out
 
     def _symmetric_block(self, idx: np.ndarray) -> np.ndarray:

@@ -54,7 +54,9 @@ def test_every_reader_sees_the_symmetric_covariance_the_upper_triangle_is_never_
     poison = iu[0] >= N_VEHICLE  # the map's upper triangle: stale storage
     st._P[iu[0][poison], iu[1][poison]] = np.nan
     np.testing.assert_array_equal(st.P, P)
-    for cols in ([0, 3, 40, 41, 160], [3, 4, 5, 6, 7, 90, *range(100, 112), 164]):  # runs of columns
+    runs = ([0, 3, 40, 41, 160], [3, 4, 5, 6, 7, 90, *range(100, 112), 164], [0, 3, 4, *range(116, 165)],
+            [*range(2, 30), 0, 3, 4], [70, *range(150, 165), 3, *range(20, 40)], [*range(60, 70), 64, 65, 66])
+    for cols in runs:  # runs of columns (read as blocks), at the end, the start, unsorted
         np.testing.assert_array_equal(st.columns(cols), P[:, cols])
         np.testing.assert_array_equal(st._rows(np.array(cols)), P[cols])  # augment's rows
     idx = np.array([[1, 7, 8, 100], [150, 3, 20, 21]])
