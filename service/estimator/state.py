@@ -112,6 +112,10 @@ def lower_downdate(src: np.ndarray, W: np.ndarray, dst: np.ndarray) -> None:
         np.subtract(src[r0:r1, r0:r1], Wb @ Wb.T, out=dst[r0:r1, r0:r1])
 
 
+#: Elements of the whole rows that ``remove_many`` gathers by two takes, at most (faster than
+#: ``np.ix_`` on a few rows, slower on many).
+TAKE_MAX = 4096
+
 #: Rows per block of a packed lower triangle: its diagonal blocks (kept whole) cost 16 rows' worth.
 PACK_BLOCK = 32
 
@@ -515,7 +519,10 @@ class State:
             start = first
         for r0 in range(start, m, PACK_BLOCK):
             r1 = min(m, r0 + PACK_BLOCK)
-            block = src[np.ix_(kept[r0:r1], kept[:r1])]
+            # Two takes: a quarter of np.ix_'s cost on a few rows (a landmark's two), not on many.
+            rows = kept[r0:r1]
+            block = (src.take(rows, axis=0).take(kept[:r1], axis=1) if rows.size * src.shape[1] <= TAKE_MAX
+                     else src[np.ix_(rows, kept[:r1])])
             if W is not None:
                 block -= W[r0:r1] @ W[:r1].T
             dst[r0:r1, :r1] = block

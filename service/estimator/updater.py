@@ -117,10 +117,12 @@ def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.n
         for (sid, kind), nu_i, var_i, nis_i, ratio_i, ok_i in zip(
             sources, nu.tolist(), var.tolist(), nis.tolist(), (nis / gate).tolist(), accept.tolist())
     ]
-    a = np.flatnonzero(accept)
-    if a.size == 0:
-        return statuses
-    if a.size < m:  # keep the accepted rows only
+    if accept.all():
+        a = None  # every row: no index (the common case)
+    else:
+        a = np.flatnonzero(accept)
+        if a.size == 0:
+            return statuses
         S, PHt, nu = S[np.ix_(a, a)], PHt[:, a], nu[a]
     L = cholesky_lower(S)
     if L is None:
@@ -129,6 +131,7 @@ def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.n
     W = _solve_lower(L, PHt.T).T  # (n, m_a)
     dx = W @ _solve_lower(L, nu)
     if refine is not None:
+        a = np.arange(m) if a is None else a
         dx = refine(cols, Pc, H[a], nu, R[a], a, dx)
     if not (np.isfinite(W).all() and np.isfinite(dx).all()):
         raise StateError("non-finite Kalman gain")
