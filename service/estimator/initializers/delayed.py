@@ -476,21 +476,23 @@ class DelayedInitializer(Initializer):
         idx = np.array([pose_of[id(a)] + pose_of[id(b)] for a, b in pairs], dtype=np.intp)
         X = port.x[idx]  # (k, 6): [psi_a, x_a, y_a, psi_b, x_b, y_b]
         ab = np.array([(a.pan + a.z, b.pan + b.z, a.sigma, b.sigma) for a, b in pairs])
-        th1, th2 = X[:, 0] + ab[:, 0], X[:, 3] + ab[:, 1]
-        sn = np.sin(th2 - th1)
+        # Both rays of every pair at once, (k, 2) columns [a, b]: [th1, th2], cos, sin, ranges.
+        th = X[:, _PSI] + ab[:, :2]
+        dth = th[:, 1] - th[:, 0]
+        sn = np.sin(dth)
         ok = np.abs(sn) >= MIN_ABS_SIN
-        sn = np.where(ok, sn, 1.0)
-        c1, s1, c2, s2 = np.cos(th1), np.sin(th1), np.cos(th2), np.sin(th2)
-        dx, dy = X[:, 4] - X[:, 1], X[:, 5] - X[:, 2]
-        r1 = (dx * s2 - dy * c2) / sn
-        r2 = (dx * s1 - dy * c1) / sn
+        sn = np.where(ok, sn, 1.0)[:, None]
+        cos, sin = np.cos(th), np.sin(th)
+        d = X[:, 4:6] - X[:, 1:3]  # [dx, dy]: camera b from camera a
+        r = (d[:, :1] * sin[:, ::-1] - d[:, 1:] * cos[:, ::-1]) / sn  # [r1, r2]
         k = len(pairs)
-        # dL/d[psi_a, x_a, y_a, psi_b, x_b, y_b], each entry a product of two of these over sn:
+        # dL/d[psi_a, x_a, y_a, psi_b, x_b, y_b], each entry a product of two factors over sn:
         # L_th1 = r1 u2 / s, L_p1 = u2 n1^T / s, L_th2 = -r2 u1 / s, L_p2 = -u1 n2^T / s.
-        V = np.stack([r1, c1, s1, c2, s2, -r2, -c1, -s1, -c2, -s2], axis=1)
+        V = np.concatenate([r, cos, sin], axis=1)
+        V = np.concatenate([V, -V], axis=1)  # [r1, r2, c1, c2, s1, s2] and their negatives
         G = np.empty((k, 12))  # C order, as the products below need for their digits
         np.multiply(V[:, _G_LEFT], V[:, _G_RIGHT], out=G)
-        G /= sn[:, None]
+        G /= sn
         G = G.reshape(k, 2, 6)
         P6 = port.sub_covs(idx)  # (k, 6, 6)
         L_th1, L_th2 = G[:, :, 0], G[:, :, 3]
@@ -504,10 +506,10 @@ class DelayedInitializer(Initializer):
         cov_relative = G_rel @ P6 @ G_rel.transpose(0, 2, 1) + noise
         var_alpha = P6[:, 0, 0] + P6[:, 3, 3] - 2.0 * P6[:, 0, 3] + va + vb
         sigma_alpha = np.sqrt(np.maximum(var_alpha, 0.0))
-        arrays = _PairArrays(idx, G, noise, cov, cov_relative, X[:, 1:3], r1[:, None] * V[:, 1:3])
+        arrays = _PairArrays(idx, G, noise, cov, cov_relative, X[:, 1:3], r[:, :1] * V[:, 2:5:2])
         score = cov_relative[:, 0, 0] + cov_relative[:, 1, 1]
         # Scalars converted once for all pairs (per-element numpy indexing costs more).
-        scalars = zip(ok.tolist(), wrap(th2 - th1).tolist(), r1.tolist(), r2.tolist(), sigma_alpha.tolist(),
+        scalars = zip(ok.tolist(), wrap(dth).tolist(), r[:, 0].tolist(), r[:, 1].tolist(), sigma_alpha.tolist(),
                       score.tolist())
         return [PairEstimate(a, b, alpha, ra, rb, sa, sc, arrays, i) if ok_i else None
                 for i, ((a, b), (ok_i, alpha, ra, rb, sa, sc)) in enumerate(zip(pairs, scalars))]
@@ -734,10 +736,14 @@ class DelayedInitializer(Initializer):
         return np.array([Lx, Ly])
 
 
-#: A pair's ``G`` (2 x 6, row-major) as products of ``_pairs``' factors ``V`` = [r1, c1, s1, c2,
-#: s2, -r2, -c1, -s1, -c2, -s2]: entry j is ``V[_G_LEFT[j]] * V[_G_RIGHT[j]] / sn``.
-_G_LEFT = np.array([0, 8, 3, 5, 1, 6, 0, 9, 4, 5, 2, 7])
-_G_RIGHT = np.array([3, 2, 1, 1, 4, 3, 4, 2, 1, 2, 4, 3])
+#: A pair's ``G`` (2 x 6, row-major) as products of ``_pairs``' factors ``V`` = [r1, r2, c1, c2,
+#: s1, s2, -r1, -r2, -c1, -c2, -s1, -s2]: entry j is ``V[_G_LEFT[j]] * V[_G_RIGHT[j]] / sn``
+#: (row 0: r1 c2, -c2 s1, c2 c1, -r2 c1, c1 s2, -c1 c2; row 1: r1 s2, -s2 s1, s2 c1, -r2 s1,
+#: s1 s2, -s1 c2).
+_G_LEFT = np.array([0, 9, 3, 7, 2, 8, 0, 11, 5, 7, 4, 10])
+_G_RIGHT = np.array([3, 4, 2, 2, 5, 3, 5, 4, 2, 4, 5, 3])
+#: The headings of a pair's two poses among its six states.
+_PSI = np.array([0, 3])
 
 #: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
 RAY_ITERATIONS = 10
