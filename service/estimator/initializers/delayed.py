@@ -772,17 +772,27 @@ def qr_complete(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Q, _, info = dorgqr(a, tau, overwrite_a=1)
     if info != 0:
         raise np.linalg.LinAlgError("qr: dorgqr failed")
+    R = qr[:k].copy()
+    for i in range(1, k):  # zero below the diagonal (np.triu's mask cost more for k = 2)
+        R[i, :i] = 0.0
     # C order, as numpy returns it: the products of Q then take the same BLAS paths (digits).
-    return np.ascontiguousarray(Q), np.triu(qr[:k])
+    return np.ascontiguousarray(Q), R
 
 
 def inverse(A: np.ndarray) -> np.ndarray:
     """``np.linalg.inv(A)``: the same LAPACK call (``dgesv`` on the identity; the same digits,
     tested) at a fifth of the wrapper's cost."""
-    _, _, X, info = dgesv(A, np.eye(A.shape[0]))
+    _, _, X, info = dgesv(A, _identity(A.shape[0]))
     if info != 0:
         raise np.linalg.LinAlgError("Singular matrix")
     return X
+
+
+@functools.lru_cache(maxsize=8)
+def _identity(n: int) -> np.ndarray:
+    eye = np.eye(n)
+    eye.flags.writeable = False  # shared: dgesv copies it (overwrite_b=0)
+    return eye
 
 
 def _index(stored: list[Sighting], s: Sighting) -> int:
