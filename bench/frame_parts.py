@@ -44,7 +44,7 @@ PARTS = [
     (filter_mod.EkfSlam, "bearings_at", "  the rays' linearization (batched)"),
     (filter_mod.EkfSlam, "bearing_rows", "  stored bearing rows (pair fallback, batched)"),
     (state_mod.State, "augment", "  new landmark (augment)"),
-    (state_mod.State, "remove_many", "  clones removed"),
+    (state_mod.State, "remove_many", "  clones removed (with the deferred downdate)"),
     (state_mod.State, "check_health", "health check"),
     (state_mod.State, "_settle", "  the downdate (deferred, once per frame)"),
 ]
