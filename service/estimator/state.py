@@ -337,16 +337,14 @@ class State:
             k += 1
         return out
 
-    def _symmetric_block(self, idx: np.ndarray) -> np.ndarray:
-        """The covariance among the indices ``idx`` (..., m), as (..., m, m): the storage's, less
-        the deferred change's (``W[idx]`` gathered once: a gather per side cost twice as much)."""
-        I, J = idx[..., :, None], idx[..., None, :]
+    def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """Covariance elements at index arrays ``I``, ``J`` (broadcast): the storage's, less the
+        deferred change's."""
         row = np.where(I < N_VEHICLE, I, np.maximum(I, J))
         out = self._P[row, I + J - row]
         W = self._pending
         if W is not None:
-            Wi = W[idx]
-            out -= (Wi[..., :, None, :] * Wi[..., None, :, :]).sum(axis=-1)
+            out -= (W[I] * W[J]).sum(axis=-1)
         return out
 
     @property
@@ -397,7 +395,7 @@ class State:
         if any(b.size != size for b in blocks):
             raise StateError("means_covs: blocks of different sizes")
         idx = np.array([b.offset for b in blocks], dtype=np.intp).reshape(-1, 1) + np.arange(size)
-        return self._x[idx], self._symmetric_block(idx)
+        return self._x[idx], self._symmetric_at(idx[:, :, None], idx[:, None, :])
 
     def sub_cov(self, idx) -> np.ndarray:
         """The joint covariance of the states ``idx`` (a copy); applies pending prediction only
@@ -405,14 +403,14 @@ class State:
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._symmetric_block(idx)
+        return self._symmetric_at(idx[:, None], idx[None, :])
 
     def sub_covs(self, idx) -> np.ndarray:
         """``sub_cov`` of each row of ``idx`` (k, m), as one (k, m, m) array of copies."""
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._symmetric_block(idx)
+        return self._symmetric_at(idx[:, :, None], idx[:, None, :])
 
     # --- prediction --------------------------------------------------------------------------
     def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:

@@ -142,18 +142,14 @@ class Candidate:
 @dataclass(slots=True)
 class _PairArrays:
     """The pairs scored together (``DelayedInitializer._pairs``), stacked; a ``PairEstimate``
-    is one of them, read from here when asked (its point computed then)."""
+    is one of them, read from here when asked."""
 
     idx: np.ndarray  # (k, 6) the state indices [psi_a, x_a, y_a, psi_b, x_b, y_b]
     G: np.ndarray  # (k, 2, 6) dL/d(those states)
     noise: np.ndarray  # (k, 2, 2)
     cov: np.ndarray  # (k, 2, 2)
     cov_relative: np.ndarray  # (k, 2, 2)
-    start: np.ndarray  # (k, 2) the first camera's position
-    ray: np.ndarray  # (k, 2) r1 [cos th1, sin th1]: the point is start + ray
-
-    def point(self, i: int) -> np.ndarray:
-        return self.start[i] + self.ray[i]
+    points: np.ndarray  # (k, 2)
 
 
 class PairEstimate:
@@ -185,7 +181,7 @@ class PairEstimate:
     def ix(self) -> Intersection:
         if self._ix is None:
             G = self._arrays.G[self._i]
-            self._ix = Intersection(self._arrays.point(self._i), self.r1, self.r2, self.parallax,
+            self._ix = Intersection(self._arrays.points[self._i], self.r1, self.r2, self.parallax,
                                     G[:, 1:3], G[:, 0], G[:, 4:6], G[:, 3])
         return self._ix
 
@@ -468,32 +464,25 @@ class DelayedInitializer(Initializer):
         ``triangulation.intersect`` and ``G_x P6 G_x^T + noise`` vectorized over the pairs."""
         if not pairs:
             return []
-        pose_of: dict[int, tuple] = {}  # a sighting's pose indices, looked up once
-        for a, b in pairs:
-            for s in (a, b):
-                if id(s) not in pose_of:
-                    pose_of[id(s)] = self._pose_idx(port, s)
-        idx = np.array([pose_of[id(a)] + pose_of[id(b)] for a, b in pairs], dtype=np.intp)
+        idx = np.array([self._pose_idx(port, a) + self._pose_idx(port, b) for a, b in pairs], dtype=np.intp)
         X = port.x[idx]  # (k, 6): [psi_a, x_a, y_a, psi_b, x_b, y_b]
         ab = np.array([(a.pan + a.z, b.pan + b.z, a.sigma, b.sigma) for a, b in pairs])
-        # Both rays of every pair at once, (k, 2) columns [a, b]: [th1, th2], cos, sin, ranges.
-        th = X[:, _PSI] + ab[:, :2]
-        dth = th[:, 1] - th[:, 0]
-        sn = np.sin(dth)
+        th1, th2 = X[:, 0] + ab[:, 0], X[:, 3] + ab[:, 1]
+        sn = np.sin(th2 - th1)
         ok = np.abs(sn) >= MIN_ABS_SIN
-        sn = np.where(ok, sn, 1.0)[:, None]
-        cos, sin = np.cos(th), np.sin(th)
-        d = X[:, 4:6] - X[:, 1:3]  # [dx, dy]: camera b from camera a
-        r = (d[:, :1] * sin[:, ::-1] - d[:, 1:] * cos[:, ::-1]) / sn  # [r1, r2]
+        sn = np.where(ok, sn, 1.0)
+        c1, s1, c2, s2 = np.cos(th1), np.sin(th1), np.cos(th2), np.sin(th2)
+        dx, dy = X[:, 4] - X[:, 1], X[:, 5] - X[:, 2]
+        r1 = (dx * s2 - dy * c2) / sn
+        r2 = (dx * s1 - dy * c1) / sn
         k = len(pairs)
-        # dL/d[psi_a, x_a, y_a, psi_b, x_b, y_b], each entry a product of two factors over sn:
-        # L_th1 = r1 u2 / s, L_p1 = u2 n1^T / s, L_th2 = -r2 u1 / s, L_p2 = -u1 n2^T / s.
-        V = np.concatenate([r, cos, sin], axis=1)
-        V = np.concatenate([V, -V], axis=1)  # [r1, r2, c1, c2, s1, s2] and their negatives
-        G = np.empty((k, 12))  # C order, as the products below need for their digits
-        np.multiply(V[:, _G_LEFT], V[:, _G_RIGHT], out=G)
-        G /= sn
-        G = G.reshape(k, 2, 6)
+        G = np.empty((k, 2, 6))  # dL/d[psi_a, x_a, y_a, psi_b, x_b, y_b]
+        G[:, 0, 0], G[:, 1, 0] = r1 * c2 / sn, r1 * s2 / sn  # L_th1 = r1 u2 / s
+        G[:, 0, 1], G[:, 0, 2] = -c2 * s1 / sn, c2 * c1 / sn  # L_p1 = u2 n1^T / s
+        G[:, 1, 1], G[:, 1, 2] = -s2 * s1 / sn, s2 * c1 / sn
+        G[:, 0, 3], G[:, 1, 3] = -r2 * c1 / sn, -r2 * s1 / sn  # L_th2 = -r2 u1 / s
+        G[:, 0, 4], G[:, 0, 5] = c1 * s2 / sn, -c1 * c2 / sn  # L_p2 = -u1 n2^T / s
+        G[:, 1, 4], G[:, 1, 5] = s1 * s2 / sn, -s1 * c2 / sn
         P6 = port.sub_covs(idx)  # (k, 6, 6)
         L_th1, L_th2 = G[:, :, 0], G[:, :, 3]
         va, vb = ab[:, 2] ** 2, ab[:, 3] ** 2
@@ -506,10 +495,11 @@ class DelayedInitializer(Initializer):
         cov_relative = G_rel @ P6 @ G_rel.transpose(0, 2, 1) + noise
         var_alpha = P6[:, 0, 0] + P6[:, 3, 3] - 2.0 * P6[:, 0, 3] + va + vb
         sigma_alpha = np.sqrt(np.maximum(var_alpha, 0.0))
-        arrays = _PairArrays(idx, G, noise, cov, cov_relative, X[:, 1:3], r[:, :1] * V[:, 2:5:2])
+        points = np.stack([X[:, 1] + r1 * c1, X[:, 2] + r1 * s1], axis=1)
+        arrays = _PairArrays(idx, G, noise, cov, cov_relative, points)
         score = cov_relative[:, 0, 0] + cov_relative[:, 1, 1]
         # Scalars converted once for all pairs (per-element numpy indexing costs more).
-        scalars = zip(ok.tolist(), wrap(dth).tolist(), r[:, 0].tolist(), r[:, 1].tolist(), sigma_alpha.tolist(),
+        scalars = zip(ok.tolist(), wrap(th2 - th1).tolist(), r1.tolist(), r2.tolist(), sigma_alpha.tolist(),
                       score.tolist())
         return [PairEstimate(a, b, alpha, ra, rb, sa, sc, arrays, i) if ok_i else None
                 for i, ((a, b), (ok_i, alpha, ra, rb, sa, sc)) in enumerate(zip(pairs, scalars))]
@@ -735,15 +725,6 @@ class DelayedInitializer(Initializer):
             return None
         return np.array([Lx, Ly])
 
-
-#: A pair's ``G`` (2 x 6, row-major) as products of ``_pairs``' factors ``V`` = [r1, r2, c1, c2,
-#: s1, s2, -r1, -r2, -c1, -c2, -s1, -s2]: entry j is ``V[_G_LEFT[j]] * V[_G_RIGHT[j]] / sn``
-#: (row 0: r1 c2, -c2 s1, c2 c1, -r2 c1, c1 s2, -c1 c2; row 1: r1 s2, -s2 s1, s2 c1, -r2 s1,
-#: s1 s2, -s1 c2).
-_G_LEFT = np.array([0, 9, 3, 7, 2, 8, 0, 11, 5, 7, 4, 10])
-_G_RIGHT = np.array([3, 4, 2, 2, 5, 3, 5, 4, 2, 4, 5, 3])
-#: The headings of a pair's two poses among its six states.
-_PSI = np.array([0, 3])
 
 #: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
 RAY_ITERATIONS = 10
