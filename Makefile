@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export OPENBLAS_NUM_THREADS ?= 1
 
-.PHONY: setup test lint demo results bench clean fuzz soak golden
+.PHONY: setup test lint demo results results-all bench clean fuzz soak golden
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,11 +27,19 @@ lint: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/bslam demo
 
-# The Monte Carlo results (docs/results.md, results.json, figures/): every shipped scenario, 30 runs
-# each, all eight filter variants, the full smoother and the causal optimum. Long: see
-# docs/evaluation.md for its measured cost and for the smaller command the committed figures came from.
+# The committed Monte Carlo results (docs/results.md, results.json, figures/): the ten bearing-only
+# scenarios, 30 runs each, the default filter against inverse depth, the full smoother and the
+# causal optimum every 20 s (about 25 min on 2 cores; docs/evaluation.md reads them). Runs are
+# cached by job and code digest in out/eval-cache, so an interrupted run resumes.
+RESULTS_SCENARIOS := corridor,webmap_fast,webmap_slow,webmap_slow_sweep,webmap_range60,webmap_forward,densemap_range15,densemap,webmap,webmap_track
 results: $(STAMP)
-	$(BIN)/bslam eval --runs 30 --scenarios all --out docs
+	$(BIN)/bslam eval --runs 30 --scenarios $(RESULTS_SCENARIOS) --initializers constrained,inverse-depth \
+	  --jacobians fej --causal-spacing 20 --jobs 2 --cache out/eval-cache --out docs
+
+# Everything: every shipped scenario (the sensor ones too), all eight filter variants, the causal
+# optimum every 10 s: hours on 2 cores, not committed.
+results-all: $(STAMP)
+	$(BIN)/bslam eval --runs 30 --scenarios all --jobs 2 --cache out/eval-cache --out out/results-all
 
 # Fuzz every decoder and the engine (docs/fuzz-results.md): 1e6 wire-decoder cases, 1e6 engine
 # records, MAVLink, configuration, recordings, checkpoints, and atheris when it is installed.
