@@ -67,9 +67,10 @@ def main() -> int:
         for init, with_range, jacobians, scale in runs:
             # "+early": the hybrid, early features kept when no pair comes (docs/method.md#inverse-depth-features)
             features = "inverse-depth" if init.endswith("+early") else None
-            rc = mrclam.RunConfig(initializer=init.removesuffix("+early"), early=features or "none",
-                                  unpaired=features or "drop", with_range=with_range, jacobians=jacobians,
-                                  odometry_scale=scale)
+            # Plain runs keep the initializer's default for unpaired candidates (RunConfig's).
+            extra = {"early": features, "unpaired": features} if features else {}
+            rc = mrclam.RunConfig(initializer=init.removesuffix("+early"), with_range=with_range,
+                                  jacobians=jacobians, odometry_scale=scale, **extra)
             t = time.perf_counter()
             rr = mrclam.run(ds, rc)
             res = mrclam.result_json(ds, rc, rr)
