@@ -124,6 +124,30 @@ def test_a_committed_transaction_is_the_same_as_no_transaction():
         a.rollback()
 
 
+@pytest.mark.parametrize("in_transaction", [False, True])
+def test_a_removal_applies_a_deferred_correction_to_the_kept_states(in_transaction):
+    # The initializing frame's order: a correction deferred, then the clones removed; the
+    # removal's pass applies W to the kept rows only (before and after the removed blocks).
+    st = random_state(n_blocks=80, seed=21, max_dim=400)
+    P, n = st.P, st.n
+    W = np.random.default_rng(3).standard_normal((n, 25)) * 0.01
+    if in_transaction:
+        st.begin()
+    st.apply_correction(np.zeros(n), W)
+    gone = [("b", 40), ("b", 41), ("b", 75)]
+    drop = np.concatenate([st.block(k).indices for k in gone])
+    keep = np.setdiff1d(np.arange(n), drop)
+    st.remove_many(gone)
+    assert st._pending is None
+    ref = (P - W @ W.T)[np.ix_(keep, keep)]
+    Pr = st.P
+    np.testing.assert_allclose(Pr, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    np.testing.assert_array_equal(Pr[:N_VEHICLE, N_VEHICLE:], Pr[N_VEHICLE:, :N_VEHICLE].T)
+    if in_transaction:
+        st.rollback()
+        np.testing.assert_array_equal(st.P, P)
+
+
 def test_removing_several_blocks_at_once_equals_removing_them_one_by_one():
     for keys in ([("b", 0), ("b", 5), ("b", 11)], [("b", 11)], [("b", 3), ("b", 4)]):
         for txn in (False, True):
