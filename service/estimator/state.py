@@ -23,9 +23,10 @@ rest is exactly symmetric. Readers get symmetric values: ``P`` (a full copy), ``
 A correction's covariance change ``P -= W W^T`` is deferred until something reads what it
 would change (``_settle``): the readers a frame's initializer uses (``columns``, ``sub_cov``,
 ``cov``) subtract ``W W^T`` from the few elements they return, ``augment`` carries ``W``'s rows
-to the new block, and a later correction appends its ``W``. The frame that initializes a
-landmark (its mapped bearings, then the landmark's rays) thus rewrites the covariance once, with
-``[W1 W2]``, instead of twice: at 500-1000 landmarks the rank-25 pass costs about 1.15-1.2x
+to the new block, a later correction appends its ``W``, and a removal applies it to the kept
+states in its own pass. The frame that initializes a landmark (its mapped bearings, then the
+landmark's rays, then its clones removed) thus rewrites the covariance once, with ``[W1 W2]``
+and without the clones, instead of twice: at 500-1000 landmarks the rank-25 pass costs about 1.15-1.2x
 the rank-10 one (bench/benchmarks-notes.md). The results differ from two passes by rounding.
 
 Transactions (``begin``/``commit``/``rollback``) make an update all-or-nothing without copying the
