@@ -451,7 +451,7 @@ def main(argv=None) -> int:
     ap.add_argument("--skip", default="", help="parts to skip: kernels,service,long,accuracy")
     ap.add_argument("--md", default=str(ROOT / "docs" / "benchmarks.md"))
     ap.add_argument("--json", default=str(ROOT / "docs" / "benchmarks.json"))
-    ap.add_argument("--figures", default=str(ROOT / "docs" / "figures"))
+    ap.add_argument("--figures", help="directory of the PNG plots (default: figures/ beside --md, as the report links them)")
     ap.add_argument("--notes", default=str(ROOT / "bench" / "benchmarks-notes.md"),
                     help="hand-written analysis appended to the report (if the file exists)")
     ap.add_argument("--no-progress", action="store_true")
@@ -460,6 +460,8 @@ def main(argv=None) -> int:
     ap.add_argument("--merge", metavar="JSON", help="keep the parts of this results file that this run skips "
                     "(each part records the command, revision and load it was measured with)")
     args = ap.parse_args(argv)
+    if args.figures is None:
+        args.figures = str(Path(args.md).parent / "figures")
     if args.quick:
         args.sizes, args.reps, args.filterpy_reps = "10,20", 3, 2
         args.service_sizes, args.service_seconds, args.latency_landmarks = "20", 2.0, 20
