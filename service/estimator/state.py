@@ -23,9 +23,10 @@ rest is exactly symmetric. Readers get symmetric values: ``P`` (a full copy), ``
 A correction's covariance change ``P -= W W^T`` is deferred until something reads what it
 would change (``_settle``): the readers a frame's initializer uses (``columns``, ``sub_cov``,
 ``cov``) subtract ``W W^T`` from the few elements they return, ``augment`` carries ``W``'s rows
-to the new block, and a later correction appends its ``W``. The frame that initializes a
-landmark (its mapped bearings, then the landmark's rays) thus rewrites the covariance once, with
-``[W1 W2]``, instead of twice: at 500-1000 landmarks the rank-25 pass costs about 1.15-1.2x
+to the new block, a later correction appends its ``W``, and a removal applies it to the kept
+states in its own pass. The frame that initializes a landmark (its mapped bearings, then the
+landmark's rays, then its clones removed) thus rewrites the covariance once, with ``[W1 W2]``
+and without the clones, instead of twice: at 500-1000 landmarks the rank-25 pass costs about 1.15-1.2x
 the rank-10 one (bench/benchmarks-notes.md). The results differ from two passes by rounding.
 
 Transactions (``begin``/``commit``/``rollback``) make an update all-or-nothing without copying the
@@ -36,6 +37,8 @@ in-place changes (the vehicle rows, appended blocks) are journalled.
 from __future__ import annotations
 
 import bisect
+import functools
+import itertools
 from dataclasses import dataclass, field
 from typing import Hashable
 
@@ -110,6 +113,10 @@ def lower_downdate(src: np.ndarray, W: np.ndarray, dst: np.ndarray) -> None:
         np.subtract(src[r0:r1, r0:r1], Wb @ Wb.T, out=dst[r0:r1, r0:r1])
 
 
+#: Elements of the whole rows that ``remove_many`` gathers by two takes, at most (faster than
+#: ``np.ix_`` on a few rows, slower on many).
+TAKE_MAX = 4096
+
 #: Rows per block of a packed lower triangle: its diagonal blocks (kept whole) cost 16 rows' worth.
 PACK_BLOCK = 32
 
@@ -151,6 +158,63 @@ def fill_upper(P: np.ndarray, vehicle_rows: np.ndarray) -> None:
         d[iu] = d.T[iu]
         P[:r0, r0:r1] = P[r0:r1, :r0].T
     P[:N_VEHICLE] = vehicle_rows
+
+
+#: Runs of at least this many consecutive indices are read from the stored triangle as one
+#: block (a few numpy calls) instead of one copy per index (which costs less for short runs).
+RUN_BLOCK = 8
+
+
+def _runs(idx: list[int]) -> list[tuple[int, int, int]]:
+    """The runs of consecutive indices in ``idx`` at or beyond the vehicle's:
+    ``(position in idx, first index, length)``."""
+    runs: list[tuple[int, int, int]] = []
+    k0 = i0 = prev = -2
+    for k, i in enumerate(idx):
+        if i != prev + 1:
+            if prev >= N_VEHICLE:
+                runs.append(_run(k0, i0, prev))
+            k0, i0 = k, i
+        prev = i
+    if prev >= N_VEHICLE:
+        runs.append(_run(k0, i0, prev))
+    return runs
+
+
+def _long_runs(idx: np.ndarray) -> list[tuple[int, int, int]]:
+    """``_runs`` of at least ``RUN_BLOCK`` indices, in order."""
+    if idx.size < RUN_BLOCK:
+        return []
+    return [r for r in _runs(idx.tolist()) if r[2] >= RUN_BLOCK]
+
+
+def _tail_run(idx: list[int]) -> tuple[int, int, int]:
+    """The run of consecutive indices (beyond the vehicle's) that ends ``idx``, if at least
+    ``RUN_BLOCK`` long: ``(position, first index, length)``, else ``(len(idx), 0, 0)``. O(1)
+    when there is none."""
+    K, L = len(idx), RUN_BLOCK
+    last = idx[-1] if K else 0
+    if K < L or last - idx[K - L] != L - 1 or idx[K - L] < N_VEHICLE:
+        return K, 0, 0
+    k = K - 1
+    while k > 0 and idx[k - 1] == idx[k] - 1 and idx[k - 1] >= N_VEHICLE:
+        k -= 1
+    if K - k < L:  # the ends only looked like a run (unsorted indices)
+        return K, 0, 0
+    return k, idx[k], K - k
+
+
+def _run(k0: int, i0: int, last: int) -> tuple[int, int, int]:
+    """The run of indices ``i0..last`` at positions from ``k0``, without its vehicle indices."""
+    skip = max(0, N_VEHICLE - i0)
+    return k0 + skip, i0 + skip, last - i0 - skip + 1
+
+
+@functools.lru_cache(maxsize=64)
+def _upper_mask(size: int) -> np.ndarray:
+    """``i < j`` over a ``size x size`` block: where a diagonal block's element is read from
+    its transposed place in the stored lower triangle."""
+    return ~np.tri(size, dtype=bool)
 
 
 @dataclass(slots=True)
@@ -227,22 +291,51 @@ class State:
         self.flush()
         n = self.n
         cols = np.asarray(cols, dtype=np.intp)
-        out = self._P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
-        for k, c in enumerate(cols.tolist()):
+        P = self._P
+        out = P[:n, cols]  # right at the vehicle rows and at and below each column's diagonal
+        # Above the diagonal, from the stored rows: one copy per column, but one block for a run
+        # of consecutive columns at the end (a candidate's clones, the newest blocks, in the
+        # sorted columns of its rays: 48 of 51). Looking for runs elsewhere cost more than it
+        # saved on a frame's landmarks.
+        lst = cols.tolist()
+        k_run, c_run, size = _tail_run(lst)
+        for k in range(k_run):
+            c = lst[k]
             if c > N_VEHICLE:
-                out[N_VEHICLE:c, k] = self._P[c, N_VEHICLE:c]
+                out[N_VEHICLE:c, k] = P[c, N_VEHICLE:c]
+        if size:
+            e = c_run + size
+            out[N_VEHICLE:c_run, k_run:] = P[c_run:e, N_VEHICLE:c_run].T
+            np.copyto(out[c_run:e, k_run:], P[c_run:e, c_run:e].T, where=_upper_mask(size))
         W = self._pending
         if W is not None:
-            out -= W @ W[cols].T
+            # (W W[cols]^T) formed transposed: in the Fortran order of ``out`` (a gather of
+            # columns), whose subtraction then runs along memory; the same products and sums.
+            out -= (W[cols] @ W.T).T
         return out
 
     def _rows(self, idx: np.ndarray) -> np.ndarray:
         """``P[idx, :]`` (k x n, a copy) of the stored triangle, as it stands."""
         n = self.n
-        out = self._P[idx, :n]
-        for k, i in enumerate(idx.tolist()):
+        P = self._P
+        out = P[idx, :n]  # right at the vehicle rows and at and left of each row's diagonal
+        # Right of the diagonal, from the stored columns: one block per long run of consecutive
+        # indices (a candidate's clones: 48 rows), one copy per other row.
+        runs = _long_runs(idx)
+        lst = idx.tolist()
+        k = 0
+        while k < len(lst):
+            if runs and k == runs[0][0]:
+                _, i, size = runs.pop(0)
+                e = i + size
+                out[k : k + size, e:n] = P[e:n, i:e].T
+                np.copyto(out[k : k + size, i:e], P[i:e, i:e].T, where=_upper_mask(size))
+                k += size
+                continue
+            i = lst[k]
             if i >= N_VEHICLE:
-                out[k, i + 1 : n] = self._P[i + 1 : n, i]
+                out[k, i + 1 : n] = P[i + 1 : n, i]
+            k += 1
         return out
 
     def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
@@ -388,10 +481,6 @@ class State:
         if not gone:
             return
         self.flush()
-        # The deferred change first: the removal then moves only the rows after the first block
-        # removed (a delayed landmark's clones are near the end), where carrying W through it
-        # would make it the transaction's first rewrite, a gather of the whole triangle.
-        self._settle()
         n = self.n
         # The kept index ranges, in order.
         keep, start = [], 0
@@ -414,24 +503,44 @@ class State:
         # Row blocks of the stored triangle gathered in order: a new row is never below its old
         # one, and each block's source is copied out before it is written, so this holds in
         # place too, where the rows before the first removed block stay as they are.
-        first = gone[0][1].offset if src is dst else 0
-        for r0 in range(first, m, PACK_BLOCK):
+        first = gone[0][1].offset
+        W, self._pending = self._pending, None
+        if W is None:
+            start = first if src is dst else 0
+        else:
+            # The deferred change is applied in the same pass, to the kept states only: the
+            # rows before the first removed block downdated where they are (into the other
+            # storage if this is the transaction's first rewrite), the rows after it as they
+            # are gathered. A delayed landmark's clones are near the end: at 25 landmarks the
+            # downdate then covers 57 of 105 states.
+            lower_downdate(src[:first, :first], W[:first], dst[:first, :first])
+            W = W[kept]
+            start = first
+        for r0 in range(start, m, PACK_BLOCK):
             r1 = min(m, r0 + PACK_BLOCK)
-            dst[r0:r1, :r1] = src[np.ix_(kept[r0:r1], kept[:r1])]
-        dst[:N_VEHICLE, :m] = src[:N_VEHICLE, kept]
+            # Two takes: a quarter of np.ix_'s cost on a few rows (a landmark's two), not on many.
+            rows = kept[r0:r1]
+            block = (src.take(rows, axis=0).take(kept[:r1], axis=1) if rows.size * src.shape[1] <= TAKE_MAX
+                     else src[np.ix_(rows, kept[:r1])])
+            if W is not None:
+                block -= W[r0:r1] @ W[:r1].T
+            dst[r0:r1, :r1] = block
+        if W is None:
+            dst[:N_VEHICLE, :m] = src[:N_VEHICLE, kept]
+        else:  # the vehicle rows from their columns, as _settle makes them
+            dst[:N_VEHICLE, N_VEHICLE:m] = dst[N_VEHICLE:m, :N_VEHICLE].T
         if src is dst and cap != self._cap:
             self.n = m
             self._relayout(cap)
         self.n = m
-        removed = {k for k, _ in gone}
-        for k in removed:
+        for k, _ in gone:
             del self._blocks[k]
             del self._first[k]
         # Blocks are replaced, never changed in place: a transaction keeps the old ones. They
         # are kept in offset order (appended at the end, never reordered), so only the last ones,
         # after the lowest removed, move: O(blocks moved), not O(map).
         offsets = [g.offset for _, g in gone]
-        shifts = np.cumsum([g.size for _, g in gone]).tolist()
+        shifts = list(itertools.accumulate(g.size for _, g in gone))
         lowest = offsets[0]
         moved = []
         for k in reversed(self._blocks):

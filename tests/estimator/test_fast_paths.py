@@ -9,7 +9,7 @@ import pytest
 
 from service.estimator import state as state_mod
 from service.estimator.filter import EkfSlam, FilterConfig
-from service.estimator.initializers import make_initializer
+from service.estimator.initializers import delayed, make_initializer
 from service.estimator.state import State, StateError, lower_downdate
 from service.estimator.triangulation import intersect
 from service.estimator.vehicle import N_VEHICLE, POSE
@@ -54,8 +54,11 @@ def test_every_reader_sees_the_symmetric_covariance_the_upper_triangle_is_never_
     poison = iu[0] >= N_VEHICLE  # the map's upper triangle: stale storage
     st._P[iu[0][poison], iu[1][poison]] = np.nan
     np.testing.assert_array_equal(st.P, P)
-    for cols in ([0, 3, 40, 41, 160], [3, 4, 5, 6, 7, 90, *range(100, 112), 164]):  # runs of columns
+    runs = ([0, 3, 40, 41, 160], [3, 4, 5, 6, 7, 90, *range(100, 112), 164], [0, 3, 4, *range(116, 165)],
+            [*range(2, 30), 0, 3, 4], [70, *range(150, 165), 3, *range(20, 40)], [*range(60, 70), 64, 65, 66])
+    for cols in runs:  # runs of columns (read as blocks), at the end, the start, unsorted
         np.testing.assert_array_equal(st.columns(cols), P[:, cols])
+        np.testing.assert_array_equal(st._rows(np.array(cols)), P[cols])  # augment's rows
     idx = np.array([[1, 7, 8, 100], [150, 3, 20, 21]])
     np.testing.assert_array_equal(st.sub_covs(idx), np.stack([P[np.ix_(i, i)] for i in idx]))
     np.testing.assert_array_equal(st.cov(("b", 30)), P[65:67, 65:67])
@@ -119,6 +122,30 @@ def test_a_committed_transaction_is_the_same_as_no_transaction():
     np.testing.assert_array_equal(a.P, P)
     with pytest.raises(StateError):
         a.rollback()
+
+
+@pytest.mark.parametrize("in_transaction", [False, True])
+def test_a_removal_applies_a_deferred_correction_to_the_kept_states(in_transaction):
+    # The initializing frame's order: a correction deferred, then the clones removed; the
+    # removal's pass applies W to the kept rows only (before and after the removed blocks).
+    st = random_state(n_blocks=80, seed=21, max_dim=400)
+    P, n = st.P, st.n
+    W = np.random.default_rng(3).standard_normal((n, 25)) * 0.01
+    if in_transaction:
+        st.begin()
+    st.apply_correction(np.zeros(n), W)
+    gone = [("b", 40), ("b", 41), ("b", 75)]
+    drop = np.concatenate([st.block(k).indices for k in gone])
+    keep = np.setdiff1d(np.arange(n), drop)
+    st.remove_many(gone)
+    assert st._pending is None
+    ref = (P - W @ W.T)[np.ix_(keep, keep)]
+    Pr = st.P
+    np.testing.assert_allclose(Pr, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    np.testing.assert_array_equal(Pr[:N_VEHICLE, N_VEHICLE:], Pr[N_VEHICLE:, :N_VEHICLE].T)
+    if in_transaction:
+        st.rollback()
+        np.testing.assert_array_equal(st.P, P)
 
 
 def test_removing_several_blocks_at_once_equals_removing_them_one_by_one():
@@ -346,3 +373,18 @@ def test_blocks_stay_in_offset_order_and_tile_the_state_through_removals_and_app
             assert st.block(key).offset == offset, (step, key)
             offset += st.block(key).size
         assert offset == st.n
+
+
+def test_the_direct_lapack_qr_and_inverse_give_numpys_digits():
+    rng = np.random.default_rng(5)
+    for m in (2, 3, 5, 17, 33):
+        for scale in (1e-3, 1.0, 1e3):
+            A = rng.standard_normal((m, 2)) * scale
+            Q, R = np.linalg.qr(A, mode="complete")
+            Qd, Rd = delayed.qr_complete(A)
+            np.testing.assert_array_equal(Qd, Q)
+            assert Qd.flags.c_contiguous  # as numpy's: the products of Q take the same BLAS paths
+            np.testing.assert_array_equal(Rd, R[:2])
+            np.testing.assert_array_equal(delayed.inverse(Rd), np.linalg.inv(R[:2]))
+    with pytest.raises(np.linalg.LinAlgError):
+        delayed.inverse(np.zeros((2, 2)))

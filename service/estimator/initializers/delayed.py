@@ -31,6 +31,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg.lapack import dgeqrf, dgesv, dorgqr
 from scipy.special import gammaincinv
 
 from ..angles import wrap
@@ -571,7 +572,7 @@ class DelayedInitializer(Initializer):
         idx = pose_idx.reshape(-1)
         H_p = np.zeros((n, 3 * n))
         H_p.reshape(n, n, 3)[np.arange(n), np.arange(n)] = Z_pose * w[:, None]
-        Q, _ = np.linalg.qr(Z_l * w[:, None], mode="complete")
+        Q, _ = qr_complete(Z_l * w[:, None])
         Q2 = Q[:, 2:]
         H_null, nu_null = Q2.T @ H_p, Q2.T @ (innovations * w)
         S = H_null @ port.sub_cov(idx) @ H_null.T + np.eye(n - 2)
@@ -669,8 +670,8 @@ class DelayedInitializer(Initializer):
         H_l = Z_l * w[:, None]
         Z_pose_w = Z_pose * w[:, None]  # H_p: block-diagonal, row i the whitened Z_pose of pose i
         nu = innovations * w
-        Q, R = np.linalg.qr(H_l, mode="complete")
-        R_inv = np.linalg.inv(R[:2])  # R is upper triangular
+        Q, R = qr_complete(H_l)
+        R_inv = inverse(R)  # R is upper triangular
         # Q^T H_p, column block i = Q[i]^T Z_pose_w[i] (the only non-zero row of H_p there).
         QH_p = (Q.T[:, :, None] * Z_pose_w[None, :, :]).reshape(n, 3 * n)
         port.add_block(key, point + R_inv @ (Q[:, :2].T @ nu), idx, -R_inv @ QH_p[:2], R_inv @ R_inv.T, first=point)
@@ -682,45 +683,45 @@ class DelayedInitializer(Initializer):
         within ``[r_min, r_max]``. The point is 2-D: each step solves its 2x2 normal equations
         in closed form (numpy's ``solve`` cost more than the rest of a step)."""
         poses = port.x[np.array([self._pose_idx(port, s) for s in sights], dtype=np.intp)]
-        px, py = poses[:, 1], poses[:, 2]
+        cams = poses[:, 1:].T.copy()  # (2, k): the cameras' positions
         rays = poses[:, 0] + np.array([s.pan + s.z for s in sights])
         w2 = np.array([1.0 / s.sigma**2 for s in sights])
 
         def residuals(Lx, Ly):
-            dx, dy = Lx - px, Ly - py
-            return wrap(rays - np.arctan2(dy, dx)), dx, dy
+            d = np.array([[Lx], [Ly]]) - cams  # (2, k): [dx, dy] of each ray
+            return wrap(rays - np.arctan2(d[1], d[0])), d
 
         Lx, Ly = float(start[0]), float(start[1])
-        r, dx, dy = residuals(Lx, Ly)
+        r, d = residuals(Lx, Ly)
         cost = float(w2 @ (r * r))
-        Z_l = np.empty((2, len(sights)))  # d bearing / d L, one column per ray
         for _ in range(RAY_ITERATIONS):
-            q = dx * dx + dy * dy
-            np.negative(dy, out=Z_l[0])
-            Z_l[1] = dx
-            Z_l /= q
-            Z_lw = Z_l * w2
-            (a, b), (_, c) = (Z_lw @ Z_l.T).tolist()
-            gx, gy = (Z_lw @ r).tolist()
+            q = np.add.reduce(d * d)  # dx^2 + dy^2
+            # d bearing / d L = [-dy, dx] / q, one column per ray; the signs are applied to the
+            # sums below (exact), so one division makes it.
+            Z = d[::-1] / q
+            Z_w = Z * w2
+            (a, b), (_, c) = (Z_w @ Z.T).tolist()
+            gx, gy = (Z_w @ r).tolist()
+            b, gx = -b, -gx
             det = a * c - b * b
             if not (det > 0.0 and math.isfinite(det)):  # parallel rays: no point
                 return None
             sx, sy = (c * gx - b * gy) / det, (a * gy - b * gx) / det
             for _ in range(6):  # halve a step that does not lower the cost
-                r_new, dx_new, dy_new = residuals(Lx + sx, Ly + sy)
+                r_new, d_new = residuals(Lx + sx, Ly + sy)
                 cost_new = float(w2 @ (r_new * r_new))
                 if cost_new <= cost:
                     break
                 sx, sy = 0.5 * sx, 0.5 * sy
             else:
                 break
-            Lx, Ly, r, dx, dy, cost = Lx + sx, Ly + sy, r_new, dx_new, dy_new, cost_new
+            Lx, Ly, r, d, cost = Lx + sx, Ly + sy, r_new, d_new, cost_new
             if math.hypot(sx, sy) < 1e-6 * math.sqrt(float(q.min())):
                 break
-        dist = np.hypot(dx, dy)
+        dist = np.hypot(d[0], d[1])
         p = self.params
-        if not (math.isfinite(Lx) and math.isfinite(Ly) and np.all(np.abs(r) < math.pi / 2)
-                and np.all(dist >= p.r_min) and np.all(dist <= p.r_max)):
+        if not (math.isfinite(Lx) and math.isfinite(Ly) and float(np.abs(r).max()) < math.pi / 2
+                and float(dist.min()) >= p.r_min and float(dist.max()) <= p.r_max):
             return None
         return np.array([Lx, Ly])
 
@@ -737,6 +738,42 @@ def chi2_quantile(p: float, dof: int) -> float:
     """``scipy.stats.chi2.ppf(p, dof)``, the same arithmetic (scipy's own ``_ppf``), without
     importing scipy.stats: that import alone is 30 MB of the service's resident memory."""
     return float(2.0 * gammaincinv(dof / 2.0, p))
+
+
+def qr_complete(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.qr(A, mode="complete")`` of a tall ``A`` (m x k), ``R`` as its k x k top: the
+    same LAPACK calls (``dgeqrf``, ``dorgqr``; the same digits, tested) without the wrapper's
+    overhead, which cost more than the factorization of a candidate's 17 x 2 rays."""
+    m, k = A.shape
+    qr, tau, _, info = dgeqrf(A)
+    if info != 0:
+        raise np.linalg.LinAlgError("qr: dgeqrf failed")
+    a = np.zeros((m, m), order="F")
+    a[:, :k] = qr
+    Q, _, info = dorgqr(a, tau, overwrite_a=1)
+    if info != 0:
+        raise np.linalg.LinAlgError("qr: dorgqr failed")
+    R = qr[:k].copy()
+    for i in range(1, k):  # zero below the diagonal (np.triu's mask cost more for k = 2)
+        R[i, :i] = 0.0
+    # C order, as numpy returns it: the products of Q then take the same BLAS paths (digits).
+    return np.ascontiguousarray(Q), R
+
+
+def inverse(A: np.ndarray) -> np.ndarray:
+    """``np.linalg.inv(A)``: the same LAPACK call (``dgesv`` on the identity; the same digits,
+    tested) at a fifth of the wrapper's cost."""
+    _, _, X, info = dgesv(A, _identity(A.shape[0]))
+    if info != 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return X
+
+
+@functools.lru_cache(maxsize=8)
+def _identity(n: int) -> np.ndarray:
+    eye = np.eye(n)
+    eye.flags.writeable = False  # shared: dgesv copies it (overwrite_b=0)
+    return eye
 
 
 def _index(stored: list[Sighting], s: Sighting) -> int:
