@@ -4,7 +4,7 @@
 
 A synthetic history (no filter: the cost of ``relinearize.solve`` alone): a vehicle circling
 (2 m/s, r = 15 m, IMU at 100 Hz, frames at 5 Hz), ``--landmarks`` on a disc of 40 m, each frame
-seeing the ``--bearings`` nearest in front; the solve starts from the truth perturbed (0.2 m, 0.2
+seeing ``--bearings`` of those in front within 30 m, drawn at random (so that most are seen twice); the solve starts from the truth perturbed (0.2 m, 0.2
 deg), as a warm start from the last re-solve would. Printed per case: the batch size, the solve's
 CPU time split into Levenberg-Marquardt and the marginal covariance, and the per-frame amortized
 cost at a period of 70 frames.
@@ -49,8 +49,8 @@ def history(n_landmarks: int, n_frames: int, per_frame: int, rng):
             t = tf
             d = lms - x[3:5]
             z = wrap(np.arctan2(d[:, 1], d[:, 0]) - x[0])
-            front = np.flatnonzero(np.abs(z) < math.radians(70))
-            near = front[np.argsort(np.hypot(*d[front].T))[:per_frame]]
+            front = np.flatnonzero((np.abs(z) < math.radians(70)) & (np.hypot(*d.T) < 30.0))
+            near = rng.choice(front, size=min(per_frame, len(front)), replace=False)
             obs = {int(j): float(z[j] + SIGMA * rng.standard_normal()) for j in near}
             h.frame(t, 0.0, SIGMA, obs, {}, x, obs, {}, {})
             truth.append(x.copy())

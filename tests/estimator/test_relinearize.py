@@ -155,3 +155,23 @@ def test_every_bearing_choice_solves(bearings):
     filt = filter_on(d, 20.0, relinearize_every=10**6, relinearize_bearings=bearings)
     assert filt.relinearize()
     assert math.isfinite(filt.state.x.sum())
+
+
+def test_marginalized_candidates_are_in_the_resolve_and_out_of_the_state():
+    # A forward camera marginalizes most candidates into the poses: their rays are landmarks of
+    # the batch problem, and the reset's marginal covariance takes them out of the state again.
+    from sim.evaluation.runner import filter_config_for, models_for
+    from sim.scenario import load_scenario
+    from sim.simulate import simulate
+
+    run = simulate(dataclasses.replace(load_scenario("webmap_forward"), duration_max=100.0), 7)
+    filt = EkfSlam(filter_config_for(run, relinearize_every=10**6), make_initializer("constrained"), t0=0.0,
+                   **models_for(run))
+    drive(filt, run.events())
+    assert filt.initializer.counters["marginalized_rows"] > 0
+    assert filt.history.marginalized and not filt.history.marginalized & set(filt.landmarks)
+    keys = set(filt.state.keys())
+    assert filt.relinearize()
+    assert set(filt.state.keys()) == keys and filt.state.is_healthy()
+    P = filt.state.P
+    assert np.linalg.eigvalsh(0.5 * (P + P.T)).min() > 0
