@@ -10,10 +10,12 @@ last re-solve's states where there was one). The filter's state is then replaced
 solution's: the vehicle at the last frame, the mapped landmarks, and the pose clones the
 initializer holds (at their frame times), with the covariance the marginal of the solution's
 inverse Hessian over those unknowns, and the solution as the first estimates (FEJ) from now on.
-Candidates are untouched: their sightings stay against the clones they were stored with.
+Candidates are untouched: their sightings stay against the clones they were stored with. A
+candidate the initializer marginalized into the poses is a landmark of the batch (its stored
+rays), which that marginal covariance takes out of the state again.
 
-What the batch does not see: bearings the filter never fused (a candidate's sightings not stored,
-bearings rejected by the gate, candidates marginalized without a landmark). So between re-solves
+What the batch does not see (with the default ``bearings="fused"``): bearings the filter never
+fused (a candidate's sightings not stored, bearings rejected by the gate). So between re-solves
 the filter is an EKF, and at a re-solve it is the batch optimum on the filter's measurements.
 
 Pure: no I/O; driven by ``EkfSlam`` through ``History``.
