@@ -43,6 +43,11 @@ class _Seen:
     z: float
 
 
+def _candidates(initializer) -> dict:
+    """A delayed initializer's candidates (source id -> ``Candidate``): their stored sightings."""
+    return getattr(initializer, "candidates", {})
+
+
 class TimeError(ValueError):
     """A sample is older than the filter's time or its interval is unusable."""
 
@@ -234,7 +239,8 @@ class EkfSlam:
 
     def _record(self, frame: BearingFrame, result: FrameResult, saved) -> None:
         """Keep what the frame gave the filter, and re-solve every ``relinearize_every`` frames."""
-        assert self.history is not None
+        assert self.history is not None and self.t is not None
+        t = self.t
         obs = dict(frame.obs)
         if frame.ranges:
             self.history = None  # a range is not in the batch problem: stop re-solving, say so
@@ -242,20 +248,20 @@ class EkfSlam:
             return
         used = {s.source_id: obs[s.source_id] for s in result.statuses if s.kind == "landmark" and s.fused}
         rejected = {s.source_id: obs[s.source_id] for s in result.statuses if s.kind == "landmark" and not s.fused}
-        before, candidates = saved[2], saved[1].candidates
+        before, candidates = saved[2], _candidates(saved[1])
         committed = {}
         for lid in self.landmarks.keys() - before.keys():
             sightings = list(candidates[lid].stored) if lid in candidates else []
             if lid in obs:
-                sightings.append(_Seen(self.t, obs[lid]))
+                sightings.append(_Seen(t, obs[lid]))
             committed[lid] = sightings
         # A candidate gone without a landmark whose rows were fused was marginalized into the poses.
         marginalized_rows = {s.source_id for s in result.statuses if s.kind == "stored" and s.fused}
         marginalized = {lid: list(c.stored) for lid, c in candidates.items()
-                        if lid in marginalized_rows and lid not in self.landmarks and lid not in self.initializer.candidates}
+                        if lid in marginalized_rows and lid not in self.landmarks and lid not in _candidates(self.initializer)}
         sigma = self.config.sigma_bearing if frame.sigma is None else frame.sigma
         try:
-            self.history.frame(self.t, frame.pan, sigma, used, committed, self.state.x[:N_VEHICLE], obs, rejected,
+            self.history.frame(t, frame.pan, sigma, used, committed, self.state.x[:N_VEHICLE], obs, rejected,
                                marginalized)
         except relinearize.RelinearizeError:
             self.history = None
@@ -268,10 +274,10 @@ class EkfSlam:
         """Replace the state by the batch solution of the filter's information so far
         (``relinearize.solve``); on any failure the state is kept as it was. Returns whether it
         was replaced."""
-        if self.history is None:
+        if self.history is None or self.t is None:
             return False
         st = self.state
-        clone_times = {s.clone: s.t for c in self.initializer.candidates.values() for s in c.stored
+        clone_times = {s.clone: s.t for c in _candidates(self.initializer).values() for s in c.stored
                        if s.clone is not None}
         blocks = {k: st.block(k) for k in st.keys()}
         snap = st.snapshot()

@@ -23,7 +23,7 @@ Pure: no I/O; driven by ``EkfSlam`` through ``History``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -54,14 +54,14 @@ class Keyframe:
     pan: float
     sigma: float
     #: The bearings the filter used from this frame: landmark id -> bearing (rad).
-    obs: dict[int, float] = field(default_factory=dict)
+    obs: dict[int, float]
     #: Every bearing the frame had (landmark id -> bearing), used or not (``BEARINGS`` "all").
-    seen: dict[int, float] = field(default_factory=dict)
+    seen: dict[int, float]
     #: Bearings of mapped landmarks the gate rejected (``BEARINGS`` "ungated").
-    rejected: dict[int, float] = field(default_factory=dict)
+    rejected: dict[int, float]
     #: The vehicle here, the start of the next re-solve: the filter's estimate after the frame,
     #: then the last re-solve's.
-    x: np.ndarray | None = None
+    x: np.ndarray
 
 
 class History:
@@ -212,7 +212,7 @@ def solve(history: History, t: float, x: np.ndarray, blocks: dict, landmarks: di
         lu = splu(H, **smoother._SPD_LU)
     except RuntimeError as e:
         raise RelinearizeError(f"the re-solve's Hessian is singular: {e}") from None
-    P = np.empty((n, n))
+    P: np.ndarray = np.empty((n, n))
     for c0 in range(0, n, COLUMN_CHUNK):
         cols = where[c0 : c0 + COLUMN_CHUNK]
         E = np.zeros((problem.n, len(cols)))
