@@ -18,9 +18,15 @@ Variants (``--variant``):
   ideal            every Jacobian at the simulator's truth
   ideal_vehicle    only the vehicle's (propagation, the vehicle's pose, the clones) at the truth
   ideal_landmarks  only the landmarks' (first estimates, commit and marginalized rays) at the truth
+  linear           ideal, and the predictions too: every innovation and the IMU step's mean from
+                   the models linearized at the truth (``h(x) + Z_x (x^ - x)``), so the filter is
+                   exactly the Kalman filter of the linearized system, the best any estimator can
+                   do with the information it fuses: what is left of the gap is information
   smoother         every Jacobian at the full smoother's solution of the run (the vehicle between
                    frames dead-reckoned from its states with the IMU; landmarks it did not place
                    keep their first estimate): an achievable linearization, but not a causal one
+  V+key=value,...  any of them with initializer parameters (``DelayedParams``), e.g.
+                   ideal+rel_sigma_max_forced=0.25
 
 Per scenario: position RMSE over the causal optimum (ratio of the means over the runs at its
 prefix ends: whole run, lap 2, after the loop closes), pose ANEES with its 95% band, landmark
@@ -42,7 +48,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from service.estimator import vehicle  # noqa: E402
+from service.estimator import bearing, vehicle  # noqa: E402
+from service.estimator.angles import wrap  # noqa: E402
 from service.estimator.filter import EkfSlam  # noqa: E402
 from service.estimator.initializers.constrained import ConstrainedInitializer  # noqa: E402
 from service.estimator.initializers.delayed import DelayedParams  # noqa: E402
@@ -52,13 +59,14 @@ from service.estimator.state_helper import InitializerPort  # noqa: E402
 from service.samples import BearingFrame  # noqa: E402
 from sim.trajectory import Trajectory  # noqa: E402
 
-#: What each variant evaluates at the reference.
+#: Each variant: its reference, what is evaluated there, and whether the means are too.
 VARIANTS = {
-    "default": (None, frozenset()),
-    "ideal": ("truth", frozenset({"vehicle", "landmarks"})),
-    "ideal_vehicle": ("truth", frozenset({"vehicle"})),
-    "ideal_landmarks": ("truth", frozenset({"landmarks"})),
-    "smoother": ("smoother", frozenset({"vehicle", "landmarks"})),
+    "default": (None, frozenset(), False),
+    "ideal": ("truth", frozenset({"vehicle", "landmarks"}), False),
+    "ideal_vehicle": ("truth", frozenset({"vehicle"}), False),
+    "ideal_landmarks": ("truth", frozenset({"landmarks"}), False),
+    "linear": ("truth", frozenset({"vehicle", "landmarks"}), True),
+    "smoother": ("smoother", frozenset({"vehicle", "landmarks"}), False),
 }
 
 
@@ -115,21 +123,26 @@ class ReferenceMotion(ImuMotion):
     """The IMU step of the estimate, its Jacobians at the reference over the same interval
     (``span``, set by the filter before each step)."""
 
-    def __init__(self, imu_density, reference):
+    def __init__(self, imu_density, reference, linear: bool = False):
         super().__init__(imu_density)
-        self.reference = reference
+        self.reference, self.linear = reference, linear
         self.span = (math.nan, math.nan)
 
     def propagate(self, xv, sample, dt, prior_xv=None):
         u = (sample.wz, sample.fx, sample.fy)
-        xv_next = vehicle.propagate(xv, u, dt, jacobians=False)
         a, b = (self.reference.vehicle(t) for t in self.span)
-        _, X_x, X_u = vehicle.propagate(a, u, dt)
+        a_next, X_x, X_u = vehicle.propagate(a, u, dt)
         V, P = [vehicle.VX, vehicle.VY], [vehicle.X, vehicle.Y]
         # FEJ's heading column, from the reference at both ends: the transitions then map the
         # world's rotation onto itself along the reference, as the bearing rows see it.
         X_x[V, vehicle.PSI] = _perp(b[V] - a[V])
         X_x[P, vehicle.PSI] = _perp(b[P] - a[P] - dt * a[V])
+        if self.linear:
+            d = xv - a
+            d[vehicle.PSI] = wrap(d[vehicle.PSI])
+            xv_next = a_next + X_x @ d
+        else:
+            xv_next = vehicle.propagate(xv, u, dt, jacobians=False)
         return xv_next, X_x, X_u @ vehicle.input_noise(self.imu_density, dt) @ X_u.T
 
 
@@ -167,15 +180,17 @@ class ReferenceEkf(EkfSlam):
     """The default (FEJ) filter with the Jacobians of ``parts`` ("vehicle", "landmarks") at
     ``reference``; with no parts, the default filter exactly."""
 
-    def __init__(self, config, initializer, reference=None, parts=frozenset(), **models):
+    def __init__(self, config, initializer, reference=None, parts=frozenset(), linear=False, **models):
         if config.jacobians != "fej":
             raise ValueError("the reference linearization replaces FEJ's first estimates: jacobians must be fej")
+        if linear and set(parts) != {"vehicle", "landmarks"}:
+            raise ValueError("linear predictions need every part at the reference")
         super().__init__(config, initializer, t0=0.0, **models)
-        self.reference, self.parts = reference, frozenset(parts)
+        self.reference, self.parts, self.linear = reference, frozenset(parts), bool(linear)
         self.port = ReferencePort(self)
         self.rays_of = None
         if "vehicle" in self.parts:
-            self.motion = ReferenceMotion(config.imu_density, reference)
+            self.motion = ReferenceMotion(config.imu_density, reference, self.linear)
 
     def predict(self, sample, t_end=None):
         if isinstance(self.motion, ReferenceMotion):
@@ -197,19 +212,59 @@ class ReferenceEkf(EkfSlam):
             lin = point if ref is None else ref
         return self._bearings(zs, pans, clone_keys, point, lin)
 
+    def bearing_row(self, source_id, kind, z, pan, R, clone_key, lm_key):
+        if not self.linear:
+            return super().bearing_row(source_id, kind, z, pan, R, clone_key, lm_key)
+        return self.bearing_rows(source_id, kind, [z], [pan], [R], [clone_key], lm_key)[0]
+
+    def _bearings(self, zs, pans, clone_keys, lm, lm_lin):
+        pose_idx, Z_pose, Z_l, nu = super()._bearings(zs, pans, clone_keys, lm, lm_lin)
+        if not self.linear:
+            return pose_idx, Z_pose, Z_l, nu
+        # The innovations of the model linearized where its Jacobians are: h(pose_lin, lm_lin)
+        # + Z_pose (pose - pose_lin) + Z_l (lm - lm_lin).
+        st = self.state
+        pose_lin = np.array([self._prior_xv[list(vehicle.POSE)] if c is None else st.first_estimate(c)
+                             for c in clone_keys]).reshape(-1, 3)
+        d_pose = st.x[pose_idx] - pose_lin
+        d_pose[:, 0] = wrap(d_pose[:, 0])
+        lm_lin = np.broadcast_to(np.asarray(lm_lin, dtype=float), (len(zs), 2))
+        z_lin = bearing.predict_many(pose_lin, lm_lin, np.asarray(pans, dtype=float), jacobians=False)
+        nu = wrap(np.asarray(zs, dtype=float) - z_lin) - np.sum(Z_pose * d_pose, axis=1) - Z_l @ (np.asarray(lm) - lm_lin[0])
+        return pose_idx, Z_pose, Z_l, nu
+
+
+def variant_base(variant: str) -> str:
+    return variant.partition("+")[0]
+
+
+def variant_params(variant: str) -> dict:
+    """``"ideal+rel_sigma_max_forced=0.25,max_sightings=24"`` -> the initializer's parameters."""
+    import ast
+
+    items = variant.partition("+")[2]
+    out = {}
+    for item in filter(None, items.split(",")):
+        key, _, value = item.partition("=")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
 
 def run_reference_filter(run, variant: str, smoother_solution=None):
     """One variant on one run, as ``runner.run_filter`` traces the default: a ``FilterTrace``."""
     from sim.evaluation.runner import FilterTrace, filter_config_for, models_for
 
-    kind, parts = VARIANTS[variant]
+    kind, parts, linear = VARIANTS[variant_base(variant)]
     reference = None
     if kind == "truth":
         reference = TruthReference(run)
     elif kind == "smoother":
         reference = SmootherReference(run, *smoother_solution)
-    filt = ReferenceEkf(filter_config_for(run), ReferenceInitializer(DelayedParams()), reference, parts,
-                        **models_for(run))
+    filt = ReferenceEkf(filter_config_for(run), ReferenceInitializer(DelayedParams(**variant_params(variant))),
+                        reference, parts, linear, **models_for(run))
     seq = Sequencer(filt)
     xs, Ps, ts, nis = [], [], [], []
     start = time.perf_counter()
@@ -327,11 +382,14 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("scenarios", nargs="+", help="SCENARIO:RUNS")
     p.add_argument("--seed0", type=int, default=7400)
-    p.add_argument("--variant", action="append", default=[], choices=sorted(VARIANTS))
+    p.add_argument("--variant", action="append", default=[], help=f"one of {', '.join(VARIANTS)}, with +key=value,...")
     p.add_argument("--spacing", type=float, default=20.0, help="s of data between the causal optimum's prefixes")
     p.add_argument("--cache", default="out/ideal-cache")
     args = p.parse_args()
     variants = args.variant or ["default", "ideal"]
+    for v in variants:
+        if variant_base(v) not in VARIANTS:
+            p.error(f"unknown variant {v!r}")
     cache = Path(args.cache) if args.cache else None
     results = {}
     for item in args.scenarios:

@@ -93,3 +93,35 @@ def test_rows_at_the_reference(run):
     assert np.allclose(Z_l_rays[0], Z_l, atol=1e-15)
     z_point = bearing.predict(filt.state.x[list(vehicle.POSE)], point, 0.2, jacobians=False)
     assert nu[0] == pytest.approx(float(wrap(0.1 - z_point)), abs=1e-12)
+
+
+def test_linear_predictions_at_the_reference(run):
+    """``linear``: the IMU step's mean and every innovation from the models linearized at the
+    truth, so the filter is the Kalman filter of the linearized system."""
+    ref = ideal_ekf.TruthReference(run)
+    motion = ideal_ekf.ReferenceMotion(np.array([0.002, 0.01, 0.01]), ref, linear=True)
+    k = 700
+    t0, t1 = float(run.truth_t[k]), float(run.truth_t[k + 1])
+    u = run.imu[k]
+    motion.span = (t0, t1)
+    a = ref.vehicle(t0).copy()
+    estimate = a + np.array([0.05, 0.3, -0.2, 2.0, -1.0])
+    x_next, X_x, _ = motion.propagate(estimate, u, t1 - t0)
+    assert np.allclose(x_next, vehicle.propagate(a, (u.wz, u.fx, u.fy), t1 - t0, jacobians=False) + X_x @ (estimate - a),
+                       atol=1e-12)
+
+    filt = ideal_ekf.ReferenceEkf(filter_config_for(run), ideal_ekf.ReferenceInitializer(), ref,
+                                  {"vehicle", "landmarks"}, True, **models_for(run))
+    seq = Sequencer(filt)
+    for e in run.events():
+        seq.add(e)
+    lid, key = next(iter(filt.landmarks.items()))
+    filt._prior_xv = ref.vehicle(filt.t).copy()
+    row = filt.bearing_row(lid, "landmark", 0.1, 0.2, 1e-4, None, key)
+    pose_true, lm_true = filt._prior_xv[list(vehicle.POSE)], run.landmarks[lid]
+    z_true, Z_pose, Z_l = bearing.predict(pose_true, lm_true, 0.2)
+    d_pose = filt.state.x[list(vehicle.POSE)] - pose_true
+    d_pose[0] = wrap(d_pose[0])
+    expected = wrap(0.1 - z_true) - Z_pose @ d_pose - Z_l @ (filt.state.mean(key) - lm_true)
+    assert row.innovation == pytest.approx(float(expected), abs=1e-12)
+    assert np.allclose(row.H, np.concatenate([Z_pose, Z_l]), atol=1e-15)
