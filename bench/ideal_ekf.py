@@ -25,6 +25,9 @@ Variants (``--variant``):
   smoother         every Jacobian at the full smoother's solution of the run (the vehicle between
                    frames dead-reckoned from its states with the IMU; landmarks it did not place
                    keep their first estimate): an achievable linearization, but not a causal one
+  refreshK         the default filter, each landmark's first estimate (FEJ's linearization point)
+                   moved to its latest estimate whenever its covariance's trace has shrunk K-fold
+                   since the last move (K = 2, 4, 10): a cheap re-linearization, tried as a fix
   V+key=value,...  any of them with initializer parameters (``DelayedParams``), e.g.
                    ideal+rel_sigma_max_forced=0.25
 
@@ -67,6 +70,11 @@ VARIANTS = {
     "ideal_landmarks": ("truth", frozenset({"landmarks"}), False),
     "linear": ("truth", frozenset({"vehicle", "landmarks"}), True),
     "smoother": ("smoother", frozenset({"vehicle", "landmarks"}), False),
+    # Not references: the default filter whose landmarks' first estimates are moved to their
+    # latest estimate each time their covariance's trace has shrunk by the factor.
+    "refresh2": (None, frozenset(), False),
+    "refresh4": (None, frozenset(), False),
+    "refresh10": (None, frozenset(), False),
 }
 
 
@@ -180,7 +188,7 @@ class ReferenceEkf(EkfSlam):
     """The default (FEJ) filter with the Jacobians of ``parts`` ("vehicle", "landmarks") at
     ``reference``; with no parts, the default filter exactly."""
 
-    def __init__(self, config, initializer, reference=None, parts=frozenset(), linear=False, **models):
+    def __init__(self, config, initializer, reference=None, parts=frozenset(), linear=False, refresh=0.0, **models):
         if config.jacobians != "fej":
             raise ValueError("the reference linearization replaces FEJ's first estimates: jacobians must be fej")
         if linear and set(parts) != {"vehicle", "landmarks"}:
@@ -189,6 +197,7 @@ class ReferenceEkf(EkfSlam):
         self.reference, self.parts, self.linear = reference, frozenset(parts), bool(linear)
         self.port = ReferencePort(self)
         self.rays_of = None
+        self.refresh, self._refresh_trace = float(refresh), {}
         if "vehicle" in self.parts:
             self.motion = ReferenceMotion(config.imu_density, reference, self.linear)
 
@@ -202,7 +211,22 @@ class ReferenceEkf(EkfSlam):
             # The vehicle's linearization point in this update's rows (and a new clone's first
             # estimate): the reference now, in place of FEJ's prior.
             self._prior_xv = self.reference.vehicle(self.t).copy()
+        if self.refresh and isinstance(sample, BearingFrame):
+            self._refresh_first_estimates(sample)
         return super().update(sample)
+
+    def _refresh_first_estimates(self, frame):
+        st = self.state
+        for lid, _ in frame.obs:
+            key = self.landmarks.get(lid)
+            if key is None:
+                continue
+            tr = float(np.trace(st.cov(key)))
+            last = self._refresh_trace.setdefault(key, tr)
+            if tr * self.refresh <= last:
+                st._first[key] = st.mean(key).copy()
+                self._refresh_trace[key] = tr
+                self.counters["first_estimates_refreshed"] += 1
 
     def bearings_at(self, zs, pans, clone_keys, point):
         point = np.asarray(point, dtype=float)
@@ -257,14 +281,16 @@ def run_reference_filter(run, variant: str, smoother_solution=None):
     """One variant on one run, as ``runner.run_filter`` traces the default: a ``FilterTrace``."""
     from sim.evaluation.runner import FilterTrace, filter_config_for, models_for
 
-    kind, parts, linear = VARIANTS[variant_base(variant)]
+    base = variant_base(variant)
+    kind, parts, linear = VARIANTS[base]
+    refresh = float(base[len("refresh"):]) if base.startswith("refresh") else 0.0
     reference = None
     if kind == "truth":
         reference = TruthReference(run)
     elif kind == "smoother":
         reference = SmootherReference(run, *smoother_solution)
     filt = ReferenceEkf(filter_config_for(run), ReferenceInitializer(DelayedParams(**variant_params(variant))),
-                        reference, parts, linear, **models_for(run))
+                        reference, parts, linear, refresh, **models_for(run))
     seq = Sequencer(filt)
     xs, Ps, ts, nis = [], [], [], []
     start = time.perf_counter()
