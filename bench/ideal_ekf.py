@@ -21,7 +21,10 @@ Variants (``--variant``):
   linear           ideal, and the predictions too: every innovation and the IMU step's mean from
                    the models linearized at the truth (``h(x) + Z_x (x^ - x)``), so the filter is
                    exactly the Kalman filter of the linearized system, the best any estimator can
-                   do with the information it fuses: what is left of the gap is information
+                   do with the information it fuses: what is left of the gap is information.
+                   Two paths stay at the estimates: a commit from the pair's Gaussian when the
+                   rays have no solution (``committed_from_pair``, counted) and inverse-depth
+                   features (``early``), whose parametrization has no true value to linearize at
   smoother         every Jacobian at the full smoother's solution of the run (the vehicle between
                    frames dead-reckoned from its states with the IMU; landmarks it did not place
                    keep their first estimate): an achievable linearization, but not a causal one
