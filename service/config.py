@@ -377,9 +377,15 @@ class ServiceConfig:
         if ini["name"] not in NAMES:
             raise ConfigError(f"initializer.name: unknown {ini['name']!r}; choose one of {', '.join(NAMES)}")
         try:
-            make_initializer(**initializer_args(ini))
+            initializer = make_initializer(**initializer_args(ini))
         except ValueError as e:
             raise ConfigError(f"initializer: {e}") from None
+        # What the filter would refuse when it is built (EkfSlam._check_relinearizable), said
+        # at load time and by key.
+        if fc.relinearize_every and (f["motion"] != "imu" or not hasattr(initializer, "candidates")
+                                     or getattr(initializer, "feature_params", None) is not None):
+            raise ConfigError("filter.relinearize_every: needs filter.motion = \"imu\" and a delayed initializer "
+                              "without inverse-depth features (initializer.early and initializer.unpaired)")
         return cls(cfg, keys, fc)
 
     def section(self, name: str) -> dict:

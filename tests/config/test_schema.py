@@ -63,3 +63,12 @@ def test_a_bad_initializer_key_fails_naming_it(key, value):
 def test_environment_sets_an_initializer_key():
     cfg = config.load(env={"BSLAM_INITIALIZER_R_MAX": "40"})
     assert math.isclose(cfg.make_initializer().params.r_max, 40.0)
+
+
+@pytest.mark.parametrize("over", [{"filter": {"relinearize_every": "70", "motion": "odometry"}},
+                                  {"filter": {"relinearize_every": "70"}, "initializer": {"name": "inverse-depth"}},
+                                  {"filter": {"relinearize_every": "70"}, "initializer": {"unpaired": "inverse-depth"}}])
+def test_a_re_solve_the_filter_cannot_do_is_refused_at_load_naming_the_key(over):
+    config.load(env={}, overrides={"filter": {"relinearize_every": "70"}})  # the IMU and constrained: fine
+    with pytest.raises(config.ConfigError, match="filter.relinearize_every"):
+        config.load(env={}, overrides=over)
