@@ -34,6 +34,7 @@ import numpy as np
 from scipy.linalg.lapack import dgeqrf, dgesv, dorgqr
 from scipy.special import gammaincinv
 
+from .. import inverse_depth as idp
 from ..angles import wrap
 from ..triangulation import MIN_ABS_SIN, Intersection
 from ..updater import MeasurementStatus
@@ -43,7 +44,7 @@ from .base import InitRecord, Initializer, Pending, require_positive_fields
 
 NAN = float("nan")
 EARLY = ("none", "inverse-depth")
-UNPAIRED = ("drop", "inverse-depth", "marginalize")
+UNPAIRED = ("drop", "inverse-depth", "marginalize", "ray-feature")
 FULL_BUFFER = ("decide", "thin")
 
 
@@ -95,7 +96,9 @@ class DelayedParams:
     #: A candidate decided without a good enough pair: "drop" it with its stored bearings, make
     #: it an "inverse-depth" feature from them (converted later by the linearity index), or
     #: "marginalize" its landmark out of its stored rays and fuse what is left, a constraint
-    #: on the poses that saw it (the multi-state constraint of an MSCKF).
+    #: on the poses that saw it (the multi-state constraint of an MSCKF), or make it a
+    #: "ray-feature": an inverse-depth feature placed from all its rays at once, at their
+    #: least-squares point, with no depth prior (marginalized when the rays do not meet).
     unpaired: str = "marginalize"
     #: A full buffer: "decide" forces a decision (the looser forced bound), "thin" only thins
     #: it, so the candidate waits for a pair that passes the quality bound (or is decided when
@@ -118,7 +121,7 @@ class DelayedParams:
 
     @property
     def uses_features(self) -> bool:
-        return self.early != "none" or self.unpaired == "inverse-depth"
+        return self.early != "none" or self.unpaired in ("inverse-depth", "ray-feature")
 
 
 @dataclass(slots=True)
@@ -513,7 +516,8 @@ class DelayedInitializer(Initializer):
         if choice is not None:
             self.counters[f"initialized_on_{why}"] += 1
             return self._initialize(port, cand, choice, None, why)
-        outcome = {"drop": "dropped", "inverse-depth": "to_feature", "marginalize": "marginalized"}[self.params.unpaired]
+        outcome = {"drop": "dropped", "inverse-depth": "to_feature", "marginalize": "marginalized",
+                   "ray-feature": "to_ray_feature"}[self.params.unpaired]
         self.counters[f"{outcome}_{why}"] += 1
         return self._unpaired(port, cand)
 
@@ -524,6 +528,12 @@ class DelayedInitializer(Initializer):
         statuses: list[MeasurementStatus] = []
         if self.params.unpaired == "marginalize" and lid not in self.features:
             statuses += self._marginalize(port, cand)
+        elif self.params.unpaired == "ray-feature" and lid not in self.features:
+            if port.map_full(extra=len(self.features)):
+                self.counters["map_full"] += 1
+                statuses += self._marginalize(port, cand)
+            else:
+                statuses += self._ray_feature(port, cand)
         elif self.params.unpaired in ("drop", "marginalize"):
             if lid in self.features:
                 port.remove([idf.feature_key(lid)])
@@ -583,6 +593,55 @@ class DelayedInitializer(Initializer):
         # Gated together above: the rows are one arbitrary basis of the rays' null space, so a
         # gate per row would be a test of that basis, not of the bearings.
         return port.fuse_block(cand.source_id, "stored", idx, H_null, nu_null, gate=math.inf)
+
+    def _ray_feature(self, port, cand: Candidate) -> list[MeasurementStatus]:
+        """The stored rays of a candidate without a good pair, as an inverse-depth feature
+        anchored at its first sighting's camera position: ``_commit_rays`` in the coordinates
+        ``(theta, rho)`` of the anchor's ray, where a far or weakly seen point is still nearly
+        linear. The two ``Q1`` rows define ``(theta, rho)``, the ``n - 2`` others are fused as a
+        pose update; no depth prior enters (the sequential ``"inverse-depth"`` conversion
+        starts from ``rho0 +- sigma_rho``, information the bearings do not hold). The feature
+        stays in the state for the loop's return and converts by the linearity index. When
+        the rays do not meet in front of the cameras the candidate is marginalized instead."""
+        sights = cand.stored
+        n = len(sights)
+        pairs = [p for p in self._pairs(port, [(sights[0], s) for s in sights[1:]])
+                 if p is not None and p.ix.r1 > 0 and p.ix.r2 > 0] if n >= 3 else []
+        start = max(pairs, key=lambda p: abs(p.ix.parallax)).ix.point if pairs else None
+        point = None if start is None else self._ray_solution(port, sights, start)
+        if point is None:
+            self.counters["ray_feature_no_point"] += 1
+            return self._marginalize(port, cand)
+        anchor = port.mean(sights[0].clone)[1:]
+        d = point - anchor
+        f_star = np.array([anchor[0], anchor[1], math.atan2(d[1], d[0]), 1.0 / math.hypot(d[0], d[1])])
+        _, P_f = idp.to_point(f_star)
+        pose_idx, Z_pose, Z_l, innovations = port.bearings_at(
+            [s.z for s in sights], [s.pan for s in sights], [s.clone for s in sights], point)
+        w = np.array([1.0 / s.sigma for s in sights])
+        idx = pose_idx.reshape(-1)
+        # Whitened rays over (every clone's pose, theta, rho): the point moves with the anchor
+        # (dp/d(x0, y0) = I), so each ray's Z_l also lands on the first clone's x and y.
+        H_p = np.zeros((n, 3 * n))
+        H_p.reshape(n, n, 3)[np.arange(n), np.arange(n)] = Z_pose
+        H_p[:, 1:3] += Z_l
+        H_p *= w[:, None]
+        H_f = (Z_l @ P_f[:, 2:]) * w[:, None]
+        nu = innovations * w
+        Q, R = np.linalg.qr(H_f, mode="complete")
+        R_inv = np.linalg.inv(R[:2])
+        QH_p, Qnu = Q.T @ H_p, Q.T @ nu
+        G_x = np.zeros((4, 3 * n))
+        G_x[0, 1] = G_x[1, 2] = 1.0  # the anchor is the first clone's position
+        G_x[2:] = -R_inv @ QH_p[:2]
+        noise = np.zeros((4, 4))
+        noise[2:, 2:] = R_inv @ R_inv.T
+        mean = f_star.copy()
+        mean[2:] += R_inv @ Qnu[:2]
+        port.add_block(idf.feature_key(cand.source_id), mean, idx, G_x, noise, first=f_star)
+        self.features[cand.source_id] = (cand.first_t, cand.seen)
+        self.counters["ray_features"] += 1
+        return port.fuse_block(cand.source_id, "stored", idx, QH_p[2:], Qnu[2:])
 
     def _discard(self, port, cand: Candidate) -> None:
         """The candidate and its clones go; its early feature, if any, stays."""

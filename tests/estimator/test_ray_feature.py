@@ -1,0 +1,79 @@
+"""A candidate decided without a good enough pair, made an inverse-depth feature from all its rays
+at once (``initializer.unpaired = "ray-feature"``, delayed.py ``_ray_feature``): the ray commit
+in the anchor's ``(theta, rho)`` coordinates, with no depth prior."""
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from service.estimator import inverse_depth as idp
+from service.estimator.angles import wrap
+from service.estimator.initializers import inverse_depth as idf
+from service.estimator.initializers.delayed import DelayedParams
+from sim.evaluation.runner import run_filter
+from sim.scenario import load_scenario
+from sim.simulate import simulate
+
+from .test_ray_commit import KEY, LID, SIGMA, candidate_filter, widest_pair
+
+
+@pytest.mark.parametrize("jacobians", ["fej", "standard"])
+def test_the_ray_feature_is_the_ray_commit_in_inverse_depth_coordinates(jacobians):
+    # The two commits condition on the same rays linearized at the same point: the feature,
+    # mapped to a point through its first-order Jacobian, must carry the Cartesian landmark's
+    # mean and its covariance with every other state, and the n - 2 pose rows are the same.
+    a, cand_a = candidate_filter(jacobians, noise=SIGMA, seed=4)
+    b, cand_b = candidate_filter(jacobians, noise=SIGMA, seed=4)
+    sa = a.initializer._ray_feature(a.port, cand_a)
+    sb = b.initializer._commit_rays(b.port, cand_b, widest_pair(b, cand_b), None, KEY)
+    assert sb is not None and len(sa) == len(sb) == len(cand_a.stored) - 2
+    assert [s.fused for s in sa] == [s.fused for s in sb] and any(s.fused for s in sa)
+    fkey = idf.feature_key(LID)
+    assert a.initializer.features[LID] == (cand_a.first_t, cand_a.seen)
+    fi = list(a.state.block(fkey).indices)
+    rest = [i for i in range(len(a.state.x)) if i not in fi]
+    f = a.state.mean(fkey)
+    # The feature's point through the Jacobian at its linearization point (the covariance
+    # algebra is then exact); the mean differs at second order only: the pose rows move the
+    # feature linearly in (theta, rho), the point moves with 1 / rho.
+    _, P_f = idp.to_point(a.state.first_estimate(fkey))
+    J = np.zeros((len(rest) + 2, len(a.state.x)))
+    J[np.arange(len(rest)), rest] = 1.0
+    J[len(rest):, fi] = P_f
+    li = list(b.state.block(KEY).indices)
+    order = [i for i in range(len(b.state.x)) if i not in li] + li
+    x_b, P_b = b.state.x[order], b.state.P[np.ix_(order, order)]
+    np.testing.assert_allclose(a.state.x[rest], x_b[:-2], atol=1e-9)
+    P_a = J @ a.state.P @ J.T
+    scale = np.sqrt(np.outer(np.diag(P_b), np.diag(P_b)))
+    np.testing.assert_allclose(P_a / scale, P_b / scale, atol=1e-9)
+    miss = idp.to_point(f, jacobians=False) - x_b[-2:]
+    assert float(miss @ np.linalg.solve(P_b[-2:, -2:], miss)) < 1e-4  # within 1% of a sigma
+    # The anchor is the first clone's position, the depth is the rays' (not a prior's).
+    np.testing.assert_allclose(f[:2], a.state.mean(cand_a.stored[0].clone)[1:], atol=1e-12)
+    assert math.sqrt(a.state.cov(fkey)[3, 3]) < 0.5 * f[3]
+
+
+def test_rays_without_a_point_in_front_are_marginalized_instead():
+    filt, cand = candidate_filter("fej", noise=0.0)
+    for s in cand.stored:
+        s.z = wrap(s.z + math.pi)  # they meet behind every camera
+    assert filt.initializer._ray_feature(filt.port, cand) == []
+    assert filt.initializer.counters["ray_feature_no_point"] == 1
+    assert filt.initializer.counters["marginalize_no_point"] == 1
+    assert LID not in filt.initializer.features
+
+
+def test_ray_feature_is_a_choice_of_unpaired():
+    assert DelayedParams(unpaired="ray-feature").uses_features
+
+
+def test_on_a_forward_camera_the_unpaired_candidates_stay_in_the_state():
+    # A 60 deg forward camera: nearly every candidate is decided without a pair. Marginalized,
+    # its landmark is gone for the return; as a ray feature it stays, and converts when linear.
+    run = simulate(dataclasses.replace(load_scenario("webmap_forward"), duration_max=150.0), 7)
+    res = run_filter(run, "constrained", {"unpaired": "ray-feature"})
+    c = res.init_counters
+    assert c["to_ray_feature_lost"] > 5 and c["ray_features"] > 5
+    assert c["ray_features"] + c["ray_feature_no_point"] >= c["to_ray_feature_lost"]
