@@ -56,6 +56,16 @@ class InitializerPort:
     def cov(self, key: Hashable) -> np.ndarray:
         return self._filt.state.cov(key).copy()
 
+    def linearization_point(self, key: Hashable) -> np.ndarray:
+        """Where the filter linearizes a block: its first estimate with first-estimates
+        Jacobians, else its latest estimate. A copy."""
+        f = self._filt
+        return (f.state.first_estimate(key) if f.fej else f.state.mean(key)).copy()
+
+    def pose_linearization_point(self) -> np.ndarray:
+        """The vehicle pose ``[psi, x, y]`` an update linearizes at (``vehicle_linearization_point``)."""
+        return self._filt.vehicle_linearization_point()[list(POSE)]
+
     def sub_cov(self, idx) -> np.ndarray:
         return self._filt.state.sub_cov(idx)
 

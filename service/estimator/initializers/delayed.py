@@ -228,6 +228,9 @@ class DelayedInitializer(Initializer):
         #: (every candidate has one; a feature outlives a candidate decided without a pair).
         self.feature_params = (feature_params or idf.InverseDepthParams()) if self.params.uses_features else None
         self.features: dict[int, tuple[float, int]] = {}
+        #: Features placed from their rays (``_ray_feature``): linearized at their first estimate
+        #: under FEJ, as a landmark is (a feature started from the depth prior is not).
+        self._ray_features: set[int] = set()
         self._clone_ids = itertools.count()
         self._n_clones = 0
         #: source id -> (its stored clones, indices of the pair pending() chose among them): the
@@ -314,7 +317,7 @@ class DelayedInitializer(Initializer):
         rows = []
         for lid, z in unmapped:
             if lid in self.features:
-                rows.append(idf.feature_row(port, lid, z, pan, sigma))
+                rows.append(idf.feature_row(port, lid, z, pan, sigma, first=lid in self._ray_features))
                 first_t, n = self.features[lid]
                 self.features[lid] = (first_t, n + 1)
         return port.fuse(rows)
@@ -327,6 +330,7 @@ class DelayedInitializer(Initializer):
             if lid in self.features and lid not in self.candidates and idf.is_linear(port, lid, self.feature_params):
                 key, p = idf.convert_feature(port, lid)
                 first_t, n = self.features.pop(lid)
+                self._ray_features.discard(lid)
                 self._record(port, lid, key, first_t, n, NAN, p, "linearity")
 
     def candidate_count(self) -> int:
@@ -538,6 +542,7 @@ class DelayedInitializer(Initializer):
             if lid in self.features:
                 port.remove([idf.feature_key(lid)])
                 del self.features[lid]
+                self._ray_features.discard(lid)
         elif lid not in self.features:
             assert self.feature_params is not None
             if port.map_full(extra=len(self.features)):
@@ -640,6 +645,7 @@ class DelayedInitializer(Initializer):
         mean[2:] += R_inv @ Qnu[:2]
         port.add_block(idf.feature_key(cand.source_id), mean, idx, G_x, noise, first=f_star)
         self.features[cand.source_id] = (cand.first_t, cand.seen)
+        self._ray_features.add(cand.source_id)
         self.counters["ray_features"] += 1
         return port.fuse_block(cand.source_id, "stored", idx, QH_p[2:], Qnu[2:])
 
@@ -656,6 +662,7 @@ class DelayedInitializer(Initializer):
             # feature, converted; the pair decided when, and is kept in the record.
             key, _ = idf.convert_feature(port, lid)
             first_t, _n = self.features.pop(lid)
+            self._ray_features.discard(lid)
             self._discard(port, cand)
             self._record(port, lid, key, first_t, cand.seen, pair.ix.parallax, pair.ix.point.copy(), trigger)
             return [_status(port.t, lid, "initialized")] if current is not None else []

@@ -30,9 +30,11 @@ def feature_key(lid: int) -> tuple:
     return ("idp", lid)
 
 
-def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None) -> Row:
+def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None, first: bool = False) -> Row:
     """The bearing of feature ``lid`` as an update row: seen from the vehicle, or from the pose
-    clone ``clone`` (a stored sighting)."""
+    clone ``clone`` (a stored sighting). ``first``: the Jacobians at the filter's linearization
+    points (the feature's and the pose's first estimates under FEJ), as a mapped landmark's
+    row has them; otherwise at the latest estimates."""
     key = feature_key(lid)
     f = port.mean(key)
     off = port.offset(key)
@@ -41,7 +43,12 @@ def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None) 
     else:
         o = port.offset(clone)
         pose_idx, pose = (o, o + 1, o + 2), port.mean(clone)
-    z_hat, Z_pose, Z_f = idp.predict(pose, f, pan)
+    if first:
+        z_hat = idp.predict(pose, f, pan, jacobians=False)
+        pose_lin = port.pose_linearization_point() if clone is None else port.linearization_point(clone)
+        _, Z_pose, Z_f = idp.predict(pose_lin, port.linearization_point(key), pan)
+    else:
+        z_hat, Z_pose, Z_f = idp.predict(pose, f, pan)
     idx = np.array([*pose_idx, off, off + 1, off + 2, off + 3])
     return Row(lid, "inverse-depth", idx, np.concatenate([Z_pose, Z_f]), wrap(z - z_hat), sigma**2)
 
