@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="constrained, parallax-threshold, first-pair, inverse-depth")
     m.add_argument("--early", choices=("none", "inverse-depth"), default="none",
                    help="a delayed initializer's early features (initializer.early, docs/method.md#inverse-depth-features)")
-    m.add_argument("--unpaired", choices=("marginalize", "drop", "inverse-depth"), default="marginalize",  # DelayedParams.unpaired
+    m.add_argument("--unpaired", choices=("marginalize", "drop", "inverse-depth", "ray-feature"), default="marginalize",  # DelayedParams.unpaired
                    help="a delayed initializer's candidates decided without a pair: marginalized (their rays constrain the poses), dropped, or kept as features (initializer.unpaired)")
     m.add_argument("--with-range", action="store_true", help="fuse the ranges too (the yardstick)")
     m.add_argument("--duration", type=float, help="use only this many seconds from the start")

@@ -65,6 +65,15 @@ def test_rays_without_a_point_in_front_are_marginalized_instead():
     assert LID not in filt.initializer.features
 
 
+def test_rays_too_weak_to_fix_the_depth_are_marginalized_instead():
+    filt, cand = candidate_filter("fej", noise=SIGMA, seed=4)
+    filt.initializer.params = DelayedParams(ray_feature_rel_sigma=1e-6)
+    assert len(filt.initializer._ray_feature(filt.port, cand)) == len(cand.stored) - 2  # the marginalized rows
+    assert filt.initializer.counters["ray_feature_weak"] == 1
+    assert filt.initializer.counters["marginalized_rows"] == len(cand.stored) - 2
+    assert LID not in filt.initializer.features
+
+
 def test_ray_feature_is_a_choice_of_unpaired():
     assert DelayedParams(unpaired="ray-feature").uses_features
 
@@ -75,5 +84,7 @@ def test_on_a_forward_camera_the_unpaired_candidates_stay_in_the_state():
     run = simulate(dataclasses.replace(load_scenario("webmap_forward"), duration_max=150.0), 7)
     res = run_filter(run, "constrained", {"unpaired": "ray-feature"})
     c = res.init_counters
-    assert c["to_ray_feature_lost"] > 5 and c["ray_features"] > 5
-    assert c["ray_features"] + c["ray_feature_no_point"] >= c["to_ray_feature_lost"]
+    assert c["to_ray_feature_lost"] > 5 and c["ray_features"] > 3
+    # Every one is a feature, or marginalized (no point, or rays too weak to fix the depth).
+    assert c["ray_features"] + c["ray_feature_no_point"] + c["ray_feature_weak"] >= c["to_ray_feature_lost"]
+    assert c["ray_feature_weak"] > 0 and c["marginalized_rows"] > 0

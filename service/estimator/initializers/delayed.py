@@ -100,6 +100,9 @@ class DelayedParams:
     #: "ray-feature": an inverse-depth feature placed from all its rays at once, at their
     #: least-squares point, with no depth prior (marginalized when the rays do not meet).
     unpaired: str = "marginalize"
+    #: A "ray-feature" is made only if its rays fix the inverse depth to this fraction of itself
+    #: (sigma_rho / rho, the rays' own information, poses given); weaker, it is marginalized.
+    ray_feature_rel_sigma: float = 0.25
     #: A full buffer: "decide" forces a decision (the looser forced bound), "thin" only thins
     #: it, so the candidate waits for a pair that passes the quality bound (or is decided when
     #: lost or too old). On a slowly panning camera the buffer fills in 3-5 s of nearly
@@ -635,12 +638,15 @@ class DelayedInitializer(Initializer):
         nu = innovations * w
         Q, R = np.linalg.qr(H_f, mode="complete")
         R_inv = np.linalg.inv(R[:2])
+        noise = np.zeros((4, 4))
+        noise[2:, 2:] = R_inv @ R_inv.T
+        if math.sqrt(noise[3, 3]) > self.params.ray_feature_rel_sigma * f_star[3]:
+            self.counters["ray_feature_weak"] += 1
+            return self._marginalize(port, cand)
         QH_p, Qnu = Q.T @ H_p, Q.T @ nu
         G_x = np.zeros((4, 3 * n))
         G_x[0, 1] = G_x[1, 2] = 1.0  # the anchor is the first clone's position
         G_x[2:] = -R_inv @ QH_p[:2]
-        noise = np.zeros((4, 4))
-        noise[2:, 2:] = R_inv @ R_inv.T
         mean = f_star.copy()
         mean[2:] += R_inv @ Qnu[:2]
         port.add_block(idf.feature_key(cand.source_id), mean, idx, G_x, noise, first=f_star)
