@@ -157,6 +157,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "hopeless_after": (_D.hopeless_after, "", "delayed: sightings after which a candidate with no admissible pair may be evicted when the clone budget is full"),
         "early": (_D.early, "", "delayed: none, or inverse-depth: a candidate is also an inverse-depth feature whose bearings update the vehicle at once; the pair still decides when to commit (docs/method.md#inverse-depth-features)"),
         "unpaired": (_D.unpaired, "", "delayed: a candidate decided without a good enough pair has its landmark marginalized out of its stored rays, which then constrain the poses that saw it (marginalize), is dropped with them (drop), becomes an inverse-depth feature from them fused one by one from the depth prior (inverse-depth), or an inverse-depth feature placed from all its rays at once with no depth prior (ray-feature; marginalized when they do not meet); docs/estimator.md#the-forward-camera"),
+        "ray_feature_rel_sigma": (_D.ray_feature_rel_sigma, "", "delayed, unpaired = ray-feature: a candidate becomes a feature only if its rays fix the inverse depth to this fraction of itself (else marginalized)"),
         "full_buffer": (_D.full_buffer, "", "delayed: a full sighting buffer forces a decision (decide), or is only thinned so the candidate waits for a better pair (thin)"),
         # Inverse depth (Civera): docs/method.md.
         "rho0": (_I.rho0, "1/m", "inverse-depth (and the delayed initializers' features, initializer.early/unpaired): initial inverse depth of a feature"),
