@@ -57,6 +57,13 @@ class Log:
     t: float | None
 
 
+def _list(m: Any, key: str) -> list:
+    """A message's list field, or an empty list when it is missing or not a list (a message
+    from another version, or a broken one, draws what it can and never raises)."""
+    v = m.get(key)
+    return v if isinstance(v, list) else []
+
+
 def _ui(points: float) -> float:
     """A radius in UI points (constant on screen at any zoom): rerun's negative radius."""
     return -float(points)
@@ -172,8 +179,8 @@ class ViewModel:
         t = m.get("t")
         if not _finite(t):
             return []
-        lms = [r for r in m.get("landmarks") or [] if isinstance(r, list) and len(r) == 6 and _finite(*r[1:])]
-        cands = [r for r in m.get("initializing") or [] if isinstance(r, list) and len(r) == 4]
+        lms = [r for r in _list(m, "landmarks") if isinstance(r, list) and len(r) == 6 and _finite(*r[1:])]
+        cands = [r for r in _list(m, "initializing") if isinstance(r, list) and len(r) == 4]
         placed = [r for r in cands if _finite(r[2], r[3])]
         out = [
             Log("map/landmarks/points", rr.Points2D([(r[1], r[2]) for r in lms], radii=[_ui(3.5)], colors=[LANDMARK],
@@ -189,8 +196,8 @@ class ViewModel:
 
     def _on_status(self, m: Any, wall: float | None) -> list[Log]:
         t, pan = m.get("t"), m.get("pan")
-        fields = m.get("fields") or []
-        records = m.get("records") or []
+        fields = _list(m, "fields")
+        records = _list(m, "records")
         if not _finite(t) or not isinstance(fields, list):
             return []
         col = {name: i for i, name in enumerate(fields)}
@@ -264,7 +271,7 @@ class ViewModel:
             self.fov = float(cam["fov"])
         if _finite(cam.get("max_range")) and cam["max_range"] > 0:
             self.max_range = float(cam["max_range"])
-        lms = [r for r in m.get("landmarks") or [] if isinstance(r, list) and len(r) == 3 and _finite(r[1], r[2])]
+        lms = [r for r in _list(m, "landmarks") if isinstance(r, list) and len(r) == 3 and _finite(r[1], r[2])]
         return [Log("map/truth/landmarks", rr.Points2D([(r[1], r[2]) for r in lms], radii=[_ui(2.5)], colors=[TRUTH],
                                                        labels=[str(r[0]) for r in lms], show_labels=False), None)]
 

@@ -7,7 +7,7 @@ import pytest
 
 rr = pytest.importorskip("rerun", reason="the view extra (rerun-sdk) is not installed")
 
-from hypothesis import given, settings  # noqa: E402
+from hypothesis import example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from service import config, protocol  # noqa: E402
@@ -201,6 +201,9 @@ fields = st.sampled_from(["t", "x", "y", "psi", "cov", "status", "flags", "landm
 @settings(max_examples=150, deadline=None)
 @given(leaf=st.sampled_from(["state", "map", "status", "diagnostics", "truth", "truth_map", "other"]),
        msg=st.dictionaries(fields, json_like, max_size=8) | json_like)
+@example(leaf="truth_map", msg={"landmarks": True})  # found by a CI run: a list field that is not a list
+@example(leaf="map", msg={"landmarks": 1, "initializing": True})
+@example(leaf="status", msg={"t": 1.0, "fields": ["id"], "records": True})
 def test_any_message_is_drawn_or_ignored_without_an_error(leaf, msg):
     vm = ViewModel()
     vm.on("state", protocol.state_message(1.0, 1, np.zeros(5), np.eye(5), "tracking"))
