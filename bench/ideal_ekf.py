@@ -60,7 +60,6 @@ from service.estimator.filter import EkfSlam  # noqa: E402
 from service.estimator.initializers.constrained import ConstrainedInitializer  # noqa: E402
 from service.estimator.initializers.delayed import DelayedParams  # noqa: E402
 from service.estimator.propagator import ImuMotion, _perp  # noqa: E402
-from service.estimator.sequencer import Sequencer  # noqa: E402
 from service.estimator.state_helper import InitializerPort  # noqa: E402
 from service.samples import BearingFrame  # noqa: E402
 from sim.trajectory import Trajectory  # noqa: E402
@@ -282,7 +281,7 @@ def variant_params(variant: str) -> dict:
 
 def run_reference_filter(run, variant: str, smoother_solution=None):
     """One variant on one run, as ``runner.run_filter`` traces the default: a ``FilterTrace``."""
-    from sim.evaluation.runner import FilterTrace, filter_config_for, models_for
+    from sim.evaluation.runner import filter_config_for, models_for, trace_filter
 
     base = variant_base(variant)
     kind, parts, linear = VARIANTS[base]
@@ -294,21 +293,7 @@ def run_reference_filter(run, variant: str, smoother_solution=None):
         reference = SmootherReference(run, *smoother_solution)
     filt = ReferenceEkf(filter_config_for(run), ReferenceInitializer(DelayedParams(**variant_params(variant))),
                         reference, parts, linear, refresh, **models_for(run))
-    seq = Sequencer(filt)
-    xs, Ps, ts, nis = [], [], [], []
-    start = time.perf_counter()
-    for e in run.events():
-        for res in seq.add(e):
-            if not isinstance(res.sample, BearingFrame):
-                continue
-            xs.append(filt.state.x[:5].copy())
-            Ps.append(filt.state.P_vehicle.copy())
-            ts.append(res.t)
-            nis += [s.nis for s in res.statuses if s.kind == "landmark"]
-    return FilterTrace(name=variant, t=np.array(ts), x=np.array(xs), P=np.array(Ps),
-                       landmarks=filt.landmark_estimates(), init_log=list(filt.init_log),
-                       counters=dict(filt.counters), init_counters=dict(filt.initializer.counters),
-                       nis=np.array(nis), runtime_s=time.perf_counter() - start, pending=len(filt.pending()))
+    return trace_filter(run, filt, variant)
 
 
 # --- the measurement ---------------------------------------------------------------------------

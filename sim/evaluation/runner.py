@@ -89,6 +89,11 @@ class FilterTrace:
 def run_filter(run: SimRun, initializer: str, init_params: dict | None = None, **config) -> FilterTrace:
     init = make_initializer(initializer, **(init_params or {}))
     filt = EkfSlam(filter_config_for(run, **config), init, t0=0.0, **models_for(run))
+    return trace_filter(run, filt, initializer)
+
+
+def trace_filter(run: SimRun, filt: EkfSlam, name: str) -> FilterTrace:
+    """Feed ``run`` to ``filt`` in time order and trace it at the camera's frames."""
     seq = Sequencer(filt)
     xs, Ps, ts, nis = [], [], [], []
     start = time.perf_counter()
@@ -109,7 +114,7 @@ def run_filter(run: SimRun, initializer: str, init_params: dict | None = None, *
             else:
                 features[p.source_id] = (np.asarray(p.point, dtype=float), np.asarray(p.cov, dtype=float))
     return FilterTrace(
-        name=initializer,
+        name=name,
         t=np.array(ts),
         x=np.array(xs),
         P=np.array(Ps),
