@@ -231,9 +231,6 @@ class DelayedInitializer(Initializer):
         #: (every candidate has one; a feature outlives a candidate decided without a pair).
         self.feature_params = (feature_params or idf.InverseDepthParams()) if self.params.uses_features else None
         self.features: dict[int, tuple[float, int]] = {}
-        #: Features placed from their rays (``_ray_feature``): linearized at their first estimate
-        #: under FEJ, as a landmark is (a feature started from the depth prior is not).
-        self._ray_features: set[int] = set()
         self._clone_ids = itertools.count()
         self._n_clones = 0
         #: source id -> (its stored clones, indices of the pair pending() chose among them): the
@@ -317,10 +314,14 @@ class DelayedInitializer(Initializer):
 
     # --- early features ------------------------------------------------------------------------
     def _fuse_features(self, port, pan, sigma, unmapped) -> list[MeasurementStatus]:
+        # Features placed from their rays are linearized at their first estimate under FEJ, as
+        # a landmark is (one started from the depth prior is not). With "ray-feature" and no
+        # early features every feature is one (early features leave no candidate without one).
+        from_rays = self.params.unpaired == "ray-feature" and self.params.early == "none"
         rows = []
         for lid, z in unmapped:
             if lid in self.features:
-                rows.append(idf.feature_row(port, lid, z, pan, sigma, first=lid in self._ray_features))
+                rows.append(idf.feature_row(port, lid, z, pan, sigma, first=from_rays))
                 first_t, n = self.features[lid]
                 self.features[lid] = (first_t, n + 1)
         return port.fuse(rows)
@@ -333,7 +334,6 @@ class DelayedInitializer(Initializer):
             if lid in self.features and lid not in self.candidates and idf.is_linear(port, lid, self.feature_params):
                 key, p = idf.convert_feature(port, lid)
                 first_t, n = self.features.pop(lid)
-                self._ray_features.discard(lid)
                 self._record(port, lid, key, first_t, n, NAN, p, "linearity")
 
     def candidate_count(self) -> int:
@@ -545,7 +545,6 @@ class DelayedInitializer(Initializer):
             if lid in self.features:
                 port.remove([idf.feature_key(lid)])
                 del self.features[lid]
-                self._ray_features.discard(lid)
         elif lid not in self.features:
             assert self.feature_params is not None
             if port.map_full(extra=len(self.features)):
@@ -640,7 +639,7 @@ class DelayedInitializer(Initializer):
         R_inv = np.linalg.inv(R[:2])
         noise = np.zeros((4, 4))
         noise[2:, 2:] = R_inv @ R_inv.T
-        if math.sqrt(noise[3, 3]) > self.params.ray_feature_rel_sigma * f_star[3]:
+        if not math.sqrt(noise[3, 3]) <= self.params.ray_feature_rel_sigma * f_star[3]:  # NaN too
             self.counters["ray_feature_weak"] += 1
             return self._marginalize(port, cand)
         QH_p, Qnu = Q.T @ H_p, Q.T @ nu
@@ -651,7 +650,6 @@ class DelayedInitializer(Initializer):
         mean[2:] += R_inv @ Qnu[:2]
         port.add_block(idf.feature_key(cand.source_id), mean, idx, G_x, noise, first=f_star)
         self.features[cand.source_id] = (cand.first_t, cand.seen)
-        self._ray_features.add(cand.source_id)
         self.counters["ray_features"] += 1
         return port.fuse_block(cand.source_id, "stored", idx, QH_p[2:], Qnu[2:])
 
@@ -668,7 +666,6 @@ class DelayedInitializer(Initializer):
             # feature, converted; the pair decided when, and is kept in the record.
             key, _ = idf.convert_feature(port, lid)
             first_t, _n = self.features.pop(lid)
-            self._ray_features.discard(lid)
             self._discard(port, cand)
             self._record(port, lid, key, first_t, cand.seen, pair.ix.parallax, pair.ix.point.copy(), trigger)
             return [_status(port.t, lid, "initialized")] if current is not None else []
