@@ -21,7 +21,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from .estimator.filter import FilterConfig
+from .estimator.filter import FilterConfig, check_relinearizable
 from .estimator.initializers import NAMES, make_initializer
 from .estimator.initializers.delayed import DelayedParams
 from .estimator.initializers.inverse_depth import InverseDepthParams
@@ -381,12 +381,11 @@ class ServiceConfig:
             initializer = make_initializer(**initializer_args(ini))
         except ValueError as e:
             raise ConfigError(f"initializer: {e}") from None
-        # What the filter would refuse when it is built (EkfSlam._check_relinearizable), said
-        # at load time and by key.
-        if fc.relinearize_every and (f["motion"] != "imu" or not hasattr(initializer, "candidates")
-                                     or getattr(initializer, "feature_params", None) is not None):
-            raise ConfigError("filter.relinearize_every: needs filter.motion = \"imu\" and a delayed initializer "
-                              "without inverse-depth features (initializer.early and initializer.unpaired)")
+        if fc.relinearize_every:  # what the filter would refuse when built, said at load by key
+            try:
+                check_relinearizable(f["motion"] == "imu", initializer)
+            except ValueError as e:
+                raise ConfigError(f"filter.{e}") from None
         return cls(cfg, keys, fc)
 
     def section(self, name: str) -> dict:

@@ -48,6 +48,17 @@ def _candidates(initializer) -> dict:
     return getattr(initializer, "candidates", {})
 
 
+def check_relinearizable(imu_motion: bool, initializer) -> None:
+    """What ``relinearize_every`` needs (``ValueError`` otherwise): the IMU as the motion input
+    (the batch problem's factors) and a delayed initializer without inverse-depth features.
+    Other measurements are registered freely: the first one fused stops the re-solves."""
+    if not imu_motion:
+        raise ValueError("relinearize_every: needs the IMU as the motion input")
+    if not hasattr(initializer, "candidates") or getattr(initializer, "feature_params", None) is not None:
+        raise ValueError("relinearize_every: needs a delayed initializer without inverse-depth features "
+                         "(initializer.early and initializer.unpaired)")
+
+
 class TimeError(ValueError):
     """A sample is older than the filter's time or its interval is unusable."""
 
@@ -155,7 +166,7 @@ class EkfSlam:
         self._prior_xv: np.ndarray | None = None  # vehicle before the last update (FEJ)
         self.history: relinearize.History | None = None
         if config.relinearize_every:
-            self._check_relinearizable()
+            check_relinearizable(isinstance(self.motion, ImuMotion), initializer)
             self.history = relinearize.History()
 
     # --- prediction ----------------------------------------------------------------------------
@@ -226,17 +237,15 @@ class EkfSlam:
             raise
         self.state.commit()
         self.counters["frames"] += 1
-        if self.history is not None and isinstance(sample, BearingFrame):
-            self._record(sample, result, saved)
+        if self.history is not None:
+            if isinstance(sample, BearingFrame):
+                self._record(sample, result, saved)
+            else:  # a measurement the batch problem does not hold: stop re-solving, say so
+                self.history = None
+                self.counters["relinearize_off"] += 1
         return result
 
     # --- re-linearizing the past (relinearize_every) ------------------------------------------
-    def _check_relinearizable(self) -> None:
-        if not isinstance(self.motion, ImuMotion) or set(self.updates) != {BearingFrame}:
-            raise ValueError("relinearize_every: needs the IMU as the motion input and camera bearings only")
-        if not hasattr(self.initializer, "candidates") or getattr(self.initializer, "feature_params", None) is not None:
-            raise ValueError("relinearize_every: needs a delayed initializer without early features")
-
     def _record(self, frame: BearingFrame, result: FrameResult, saved) -> None:
         """Keep what the frame gave the filter, and re-solve every ``relinearize_every`` frames."""
         assert self.history is not None and self.t is not None

@@ -72,3 +72,12 @@ def test_a_re_solve_the_filter_cannot_do_is_refused_at_load_naming_the_key(over)
     config.load(env={}, overrides={"filter": {"relinearize_every": "70"}})  # the IMU and constrained: fine
     with pytest.raises(config.ConfigError, match="filter.relinearize_every"):
         config.load(env={}, overrides=over)
+
+
+def test_a_service_with_re_solves_builds_its_engine():
+    # The service registers every sensor's update model; only the motion input and the
+    # initializer decide whether re-solving can run.
+    from service.engine import Engine
+
+    engine = Engine(config.load(env={}, overrides={"filter": {"relinearize_every": "70"}}))
+    assert engine.filt.history is not None

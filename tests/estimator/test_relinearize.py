@@ -175,3 +175,23 @@ def test_marginalized_candidates_are_in_the_resolve_and_out_of_the_state():
     assert set(filt.state.keys()) == keys and filt.state.is_healthy()
     P = filt.state.P
     assert np.linalg.eigvalsh(0.5 * (P + P.T)).min() > 0
+
+
+def test_a_measurement_the_batch_does_not_hold_stops_resolving():
+    # Other update models may be registered (the service registers every sensor's); the first
+    # such measurement fused ends the re-solves, counted, and the filter goes on as an EKF.
+    from service.estimator.bearing_update import BearingUpdate
+    from service.estimator.body_velocity import BodyVelocityUpdate
+    from service.samples import OdometrySample
+
+    d = simulate(7, duration=6.0)
+    filt = EkfSlam(dataclasses.replace(CONFIG, x0=tuple(d["x0"]), relinearize_every=10**6),
+                   make_initializer("constrained"), t0=0.0, updates=[BearingUpdate(), BodyVelocityUpdate()])
+    events = sorted([s for s in d["imu"] if s.t <= 3.0] + [f for f in d["frames"] if f.t <= 2.99],
+                    key=lambda s: (s.t, isinstance(s, BearingFrame)))
+    drive(filt, events)
+    assert filt.history is not None and filt.history.frames
+    filt.update(OdometrySample(filt.t, 2.0, 0.0))
+    assert filt.history is None and filt.counters["relinearize_off"] == 1
+    assert not filt.relinearize()
+    assert np.all(np.isfinite(filt.state.x))
