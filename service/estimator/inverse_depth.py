@@ -74,3 +74,25 @@ def linearity_index(f, sigma_rho: float, camera_xy) -> float:
         return math.inf
     cos_a = (h[0] * math.cos(th) + h[1] * math.sin(th)) / d
     return 4.0 * (sigma_rho / rho**2) * abs(cos_a) / d
+
+
+
+def second_order_variance(f, camera_xy, cov_fp) -> float:
+    """The second-order term of the bearing of feature ``f`` from a camera at ``camera_xy``
+    (rad^2): ``tr((Z_dd Sigma)^2) / 2``, what the second-order EKF adds to the innovation's
+    variance (Gelb 1974), with ``Z_dd`` the Hessian of ``atan2(d)`` in the relative position
+    ``d = point(f) - camera`` and ``Sigma`` the covariance of ``d``; ``cov_fp`` is the joint
+    covariance (6, 6) of ``f`` and the camera's position. For ``Sigma = s^2 I`` it is
+    ``(s / |d|)^4``: negligible for a point and a camera known to a few percent of the range,
+    larger than a 1 deg bearing's own variance from a fifth of it (a loop closing after a long
+    drift), where one linearized bearing claims far more than it holds."""
+    point, P_f = to_point(f)
+    D = np.hstack([P_f, -np.eye(2)])
+    S = D @ np.asarray(cov_fp, dtype=float) @ D.T
+    dx, dy = point - np.asarray(camera_xy, dtype=float)
+    q = dx * dx + dy * dy
+    if q < 1e-18:
+        raise ValueError("inverse-depth bearing undefined")
+    Z_dd = np.array([[2.0 * dx * dy, dy * dy - dx * dx], [dy * dy - dx * dx, -2.0 * dx * dy]]) / (q * q)
+    M = Z_dd @ S
+    return 0.5 * float(np.trace(M @ M))

@@ -88,3 +88,82 @@ def test_on_a_forward_camera_the_unpaired_candidates_stay_in_the_state():
     # Every one is a feature, or marginalized (no point, or rays too weak to fix the depth).
     assert c["ray_features"] + c["ray_feature_no_point"] + c["ray_feature_weak"] >= c["to_ray_feature_lost"]
     assert c["ray_feature_weak"] > 0 and c["marginalized_rows"] > 0
+
+
+def _bearing_hessian(d):
+    """d^2 atan2(d) / dd^2: central differences of the bearing's gradient, [-dy, dx] / |d|^2
+    (itself tested against differences in test_models.py)."""
+    from .numdiff import jacobian
+
+    return jacobian(lambda v: np.array([-v[1], v[0]]) / (v @ v), d)
+
+
+def test_second_order_variance_is_half_the_trace_of_the_squared_hessian_times_the_covariance():
+    rng = np.random.default_rng(2)
+    f = np.array([1.0, -2.0, 0.7, 1 / 25.0])
+    camera = np.array([-3.0, 4.0])
+    A = rng.standard_normal((6, 6))
+    cov = A @ A.T * 1e-4
+    point, P_f = idp.to_point(f)
+    D = np.hstack([P_f, -np.eye(2)])
+    S = D @ cov @ D.T
+    H = _bearing_hessian(point - camera)
+    expected = 0.5 * np.trace(H @ S @ H @ S)
+    assert idp.second_order_variance(f, camera, cov) == pytest.approx(expected, rel=1e-5)
+    # The variance of the quadratic term 0.5 e^T H e for e ~ N(0, S), by sampling.
+    e = rng.multivariate_normal(np.zeros(2), S, size=200_000)
+    q = 0.5 * np.einsum("ni,ij,nj->n", e, H, e)
+    assert np.var(q) == pytest.approx(expected, rel=0.03)
+
+
+def test_second_order_variance_of_an_isotropic_uncertainty_is_its_ratio_to_the_range_to_the_fourth():
+    f = np.array([0.0, 0.0, 0.3, 1 / 30.0])
+    camera = np.array([5.0, -1.0])
+    r = float(np.hypot(*(idp.to_point(f, jacobians=False) - camera)))
+    # The point known exactly, the camera's position to s = 6 m in every direction.
+    cov = np.zeros((6, 6))
+    cov[4:, 4:] = 36.0 * np.eye(2)
+    assert idp.second_order_variance(f, camera, cov) == pytest.approx((6.0 / r) ** 4, rel=1e-12)
+
+
+def _feature_filter():
+    filt, cand = candidate_filter("fej", noise=SIGMA, seed=4)
+    init = filt.initializer
+    init.feature_params = idf.InverseDepthParams()
+    init._ray_feature(filt.port, cand)
+    init._discard(filt.port, cand)
+    # The vehicle moved on, its uncertainty grown: a feature seen again after a drift.
+    filt.state.x[[0, 3, 4]] = [0.3, 16.0, 10.0]
+    filt.state.inflate_vehicle([0.02, 0.1, 0.1, 4.0, 4.0])
+    filt._prior_xv = filt.state.x[:5].copy()
+    f = filt.state.mean(idf.feature_key(LID))
+    p = idp.to_point(f, jacobians=False)
+    z = wrap(math.atan2(p[1] - 10.0, p[0] - 16.0) - 0.3 - 0.2 + 0.01)
+    return filt, z
+
+
+@pytest.mark.parametrize("rows", ["first", "latest", "latest-second-order", "first-second-order"])
+def test_a_ray_features_later_bearing_is_linearized_as_ray_feature_rows_says(rows):
+    filt, z = _feature_filter()
+    init = filt.initializer
+    init.params = DelayedParams(unpaired="ray-feature", ray_feature_rows=rows)
+    key = idf.feature_key(LID)
+    plain = idf.feature_row(filt.port, LID, z, 0.2, SIGMA, first=rows.startswith("first"))
+    off = filt.state.block(key).offset
+    extra = idp.second_order_variance(filt.state.mean(key), filt.state.x[3:5],
+                                      filt.state.sub_cov(np.array([off, off + 1, off + 2, off + 3, 3, 4])))
+    assert extra > SIGMA**2  # 2 m of the vehicle's position at ~20 m: the linearization is poor
+    probe, _ = _feature_filter()  # the same filter, to fuse in
+    probe.initializer.params = init.params
+    (status,) = probe.initializer._fuse_features(probe.port, 0.2, SIGMA, [(LID, z)])
+    S = float(plain.H @ filt.state.sub_cov(plain.idx) @ plain.H) + SIGMA**2
+    assert status.innovation_variance == pytest.approx(S + (extra if rows.endswith("second-order") else 0.0),
+                                                       rel=1e-9)
+    if rows.startswith("first"):  # the Jacobians at the first estimate differ from the latest's
+        latest = idf.feature_row(filt.port, LID, z, 0.2, SIGMA)
+        assert not np.allclose(latest.H, plain.H)
+
+
+def test_ray_feature_rows_rejects_an_unknown_choice():
+    with pytest.raises(ValueError, match="ray_feature_rows"):
+        DelayedParams(unpaired="ray-feature", ray_feature_rows="second")

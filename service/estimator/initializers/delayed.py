@@ -46,6 +46,8 @@ NAN = float("nan")
 EARLY = ("none", "inverse-depth")
 UNPAIRED = ("drop", "inverse-depth", "marginalize", "ray-feature")
 FULL_BUFFER = ("decide", "thin")
+#: How a ray feature's later bearings are linearized (``DelayedParams.ray_feature_rows``).
+RAY_FEATURE_ROWS = ("first", "latest", "latest-second-order", "first-second-order")
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,12 @@ class DelayedParams:
     #: A "ray-feature" is made only if its rays fix the inverse depth to this fraction of itself
     #: (sigma_rho / rho, the rays' own information, poses given); weaker, it is marginalized.
     ray_feature_rel_sigma: float = 0.25
+    #: A ray feature's later bearings: Jacobians at its "first" estimate (under FEJ, as a
+    #: landmark's) or at the "latest"; "...-second-order": their variance also grows by the
+    #: bearing's second-order term, which dominates when a loop closes after a long drift (the
+    #: forward camera's overconfidence: docs/estimator.md, "Why the ray feature was
+    #: overconfident on the forward camera").
+    ray_feature_rows: str = "first"
     #: A full buffer: "decide" forces a decision (the looser forced bound), "thin" only thins
     #: it, so the candidate waits for a pair that passes the quality bound (or is decided when
     #: lost or too old). On a slowly panning camera the buffer fills in 3-5 s of nearly
@@ -110,11 +118,14 @@ class DelayedParams:
     full_buffer: str = "decide"
 
     def __post_init__(self) -> None:
-        require_positive_fields(self, skip=("early", "unpaired", "full_buffer"))
+        require_positive_fields(self, skip=("early", "unpaired", "full_buffer", "ray_feature_rows"))
         if self.early not in EARLY:
             raise ValueError(f"initializer.early: choose one of {', '.join(EARLY)}, got {self.early!r}")
         if self.unpaired not in UNPAIRED:
             raise ValueError(f"initializer.unpaired: choose one of {', '.join(UNPAIRED)}, got {self.unpaired!r}")
+        if self.ray_feature_rows not in RAY_FEATURE_ROWS:
+            raise ValueError(f"initializer.ray_feature_rows: choose one of {', '.join(RAY_FEATURE_ROWS)}, "
+                             f"got {self.ray_feature_rows!r}")
         if self.full_buffer not in FULL_BUFFER:
             raise ValueError(f"initializer.full_buffer: choose one of {', '.join(FULL_BUFFER)}, got {self.full_buffer!r}")
         if self.alpha_min >= math.pi / 2:
@@ -318,10 +329,12 @@ class DelayedInitializer(Initializer):
         # a landmark is (one started from the depth prior is not). With "ray-feature" and no
         # early features every feature is one (early features leave no candidate without one).
         from_rays = self.params.unpaired == "ray-feature" and self.params.early == "none"
+        mode = self.params.ray_feature_rows if from_rays else "latest"
+        first, second_order = mode.startswith("first"), mode.endswith("second-order")
         rows = []
         for lid, z in unmapped:
             if lid in self.features:
-                rows.append(idf.feature_row(port, lid, z, pan, sigma, first=from_rays))
+                rows.append(idf.feature_row(port, lid, z, pan, sigma, first=first, second_order=second_order))
                 first_t, n = self.features[lid]
                 self.features[lid] = (first_t, n + 1)
         return port.fuse(rows)

@@ -30,11 +30,14 @@ def feature_key(lid: int) -> tuple:
     return ("idp", lid)
 
 
-def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None, first: bool = False) -> Row:
+def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None, first: bool = False,
+                second_order: bool = False) -> Row:
     """The bearing of feature ``lid`` as an update row: seen from the vehicle, or from the pose
     clone ``clone`` (a stored sighting). ``first``: the Jacobians at the filter's linearization
     points (the feature's and the pose's first estimates under FEJ), as a mapped landmark's
-    row has them; otherwise at the latest estimates."""
+    row has them; otherwise at the latest estimates. ``second_order``: the bearing's variance
+    grows by its second-order term (``inverse_depth.second_order_variance``) at the latest
+    estimates."""
     key = feature_key(lid)
     f = port.mean(key)
     off = port.offset(key)
@@ -50,7 +53,11 @@ def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None, 
     else:
         z_hat, Z_pose, Z_f = idp.predict(pose, f, pan)
     idx = np.array([*pose_idx, off, off + 1, off + 2, off + 3])
-    return Row(lid, "inverse-depth", idx, np.concatenate([Z_pose, Z_f]), wrap(z - z_hat), sigma**2)
+    R = sigma**2
+    if second_order:
+        R += idp.second_order_variance(f, pose[1:], port.sub_cov(np.array([off, off + 1, off + 2, off + 3,
+                                                                           pose_idx[1], pose_idx[2]])))
+    return Row(lid, "inverse-depth", idx, np.concatenate([Z_pose, Z_f]), wrap(z - z_hat), R)
 
 
 def start_feature(port, lid: int, z: float, pan: float, sigma: float, params: InverseDepthParams,
