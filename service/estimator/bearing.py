@@ -73,3 +73,20 @@ def _jacobians(dx: np.ndarray, dy: np.ndarray):
     Z_pose[:, 0] = -1.0
     Z_pose[:, 1:] = -Z_l
     return Z_pose, Z_l
+
+
+def second_order_variance(d, cov_d) -> float:
+    """The second-order term of a bearing to a point at ``d`` relative to the camera (rad^2):
+    ``tr((Z_dd Sigma)^2) / 2``, what the second-order EKF adds to the innovation's variance
+    (Gelb 1974), with ``Z_dd`` the Hessian of ``atan2(d)`` and ``Sigma = cov_d`` the covariance
+    (2, 2) of ``d``. For ``Sigma = s^2 I`` it is ``(s / |d|)^4``: negligible for a point and a
+    camera known to a few percent of the range, larger than a 1 deg bearing's own variance from
+    a fifth of it (a loop closing after a long drift, a point passed at a few metres), where one
+    linearized bearing claims far more than it holds."""
+    dx, dy = float(d[0]), float(d[1])
+    q = dx * dx + dy * dy
+    if q < 1e-18:
+        raise ValueError("bearing undefined: the point is at the camera")
+    Z_dd = np.array([[2.0 * dx * dy, dy * dy - dx * dx], [dy * dy - dx * dx, -2.0 * dx * dy]]) / (q * q)
+    M = Z_dd @ np.asarray(cov_d, dtype=float)
+    return 0.5 * float(np.trace(M @ M))

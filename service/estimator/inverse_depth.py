@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from . import bearing
 from .angles import wrap
 
 
@@ -77,22 +78,12 @@ def linearity_index(f, sigma_rho: float, camera_xy) -> float:
 
 
 
+
 def second_order_variance(f, camera_xy, cov_fp) -> float:
-    """The second-order term of the bearing of feature ``f`` from a camera at ``camera_xy``
-    (rad^2): ``tr((Z_dd Sigma)^2) / 2``, what the second-order EKF adds to the innovation's
-    variance (Gelb 1974), with ``Z_dd`` the Hessian of ``atan2(d)`` in the relative position
-    ``d = point(f) - camera`` and ``Sigma`` the covariance of ``d``; ``cov_fp`` is the joint
-    covariance (6, 6) of ``f`` and the camera's position. For ``Sigma = s^2 I`` it is
-    ``(s / |d|)^4``: negligible for a point and a camera known to a few percent of the range,
-    larger than a 1 deg bearing's own variance from a fifth of it (a loop closing after a long
-    drift), where one linearized bearing claims far more than it holds."""
+    """``bearing.second_order_variance`` of feature ``f`` seen from a camera at ``camera_xy``;
+    ``cov_fp``: the joint covariance (6, 6) of ``f`` and the camera's position, mapped to the
+    point relative to the camera through ``to_point``'s Jacobian."""
     point, P_f = to_point(f)
     D = np.hstack([P_f, -np.eye(2)])
-    S = D @ np.asarray(cov_fp, dtype=float) @ D.T
-    dx, dy = point - np.asarray(camera_xy, dtype=float)
-    q = dx * dx + dy * dy
-    if q < 1e-18:
-        raise ValueError("inverse-depth bearing undefined")
-    Z_dd = np.array([[2.0 * dx * dy, dy * dy - dx * dx], [dy * dy - dx * dx, -2.0 * dx * dy]]) / (q * q)
-    M = Z_dd @ S
-    return 0.5 * float(np.trace(M @ M))
+    return bearing.second_order_variance(point - np.asarray(camera_xy, dtype=float),
+                                         D @ np.asarray(cov_fp, dtype=float) @ D.T)

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from service.estimator import inverse_depth as idp
+from service.estimator import bearing, inverse_depth as idp
 from service.estimator.angles import wrap
 from service.estimator.initializers import inverse_depth as idf
 from service.estimator.initializers.delayed import DelayedParams
@@ -100,20 +100,28 @@ def _bearing_hessian(d):
 
 def test_second_order_variance_is_half_the_trace_of_the_squared_hessian_times_the_covariance():
     rng = np.random.default_rng(2)
+    d = np.array([12.0, -5.0])
+    A = rng.standard_normal((2, 2))
+    S = A @ A.T
+    H = _bearing_hessian(d)
+    expected = 0.5 * np.trace(H @ S @ H @ S)
+    assert bearing.second_order_variance(d, S) == pytest.approx(expected, rel=1e-6)
+    # The variance of the quadratic term 0.5 e^T H e for e ~ N(0, S), by sampling.
+    e = rng.multivariate_normal(np.zeros(2), S, size=200_000)
+    q = 0.5 * np.einsum("ni,ij,nj->n", e, H, e)
+    assert np.var(q) == pytest.approx(expected, rel=0.03)
+
+
+def test_a_features_second_order_variance_is_that_of_its_point_relative_to_the_camera():
+    rng = np.random.default_rng(3)
     f = np.array([1.0, -2.0, 0.7, 1 / 25.0])
     camera = np.array([-3.0, 4.0])
     A = rng.standard_normal((6, 6))
     cov = A @ A.T * 1e-4
     point, P_f = idp.to_point(f)
     D = np.hstack([P_f, -np.eye(2)])
-    S = D @ cov @ D.T
-    H = _bearing_hessian(point - camera)
-    expected = 0.5 * np.trace(H @ S @ H @ S)
-    assert idp.second_order_variance(f, camera, cov) == pytest.approx(expected, rel=1e-5)
-    # The variance of the quadratic term 0.5 e^T H e for e ~ N(0, S), by sampling.
-    e = rng.multivariate_normal(np.zeros(2), S, size=200_000)
-    q = 0.5 * np.einsum("ni,ij,nj->n", e, H, e)
-    assert np.var(q) == pytest.approx(expected, rel=0.03)
+    assert idp.second_order_variance(f, camera, cov) == pytest.approx(
+        bearing.second_order_variance(point - camera, D @ cov @ D.T), rel=1e-12)
 
 
 def test_second_order_variance_of_an_isotropic_uncertainty_is_its_ratio_to_the_range_to_the_fourth():
@@ -167,3 +175,20 @@ def test_a_ray_features_later_bearing_is_linearized_as_ray_feature_rows_says(row
 def test_ray_feature_rows_rejects_an_unknown_choice():
     with pytest.raises(ValueError, match="ray_feature_rows"):
         DelayedParams(unpaired="ray-feature", ray_feature_rows="second")
+
+
+def test_a_ray_feature_converts_by_the_linearity_index_unless_told_never():
+    filt, _ = _feature_filter()
+    init = filt.initializer
+    init.feature_params = idf.InverseDepthParams(linearity_threshold=1e9)  # linear enough, always
+    init.params = DelayedParams(unpaired="ray-feature", ray_feature_convert="never")
+    init._convert_linear(filt.port, [LID])
+    assert LID in init.features and LID not in filt.landmarks
+    init.params = DelayedParams(unpaired="ray-feature")  # "linearity"
+    init._convert_linear(filt.port, [LID])
+    assert LID not in init.features and filt.landmarks[LID] == ("lm", LID)
+
+
+def test_ray_feature_convert_rejects_an_unknown_choice():
+    with pytest.raises(ValueError, match="ray_feature_convert"):
+        DelayedParams(unpaired="ray-feature", ray_feature_convert="later")

@@ -48,6 +48,8 @@ UNPAIRED = ("drop", "inverse-depth", "marginalize", "ray-feature")
 FULL_BUFFER = ("decide", "thin")
 #: How a ray feature's later bearings are linearized (``DelayedParams.ray_feature_rows``).
 RAY_FEATURE_ROWS = ("first", "latest", "latest-second-order", "first-second-order")
+#: When a ray feature becomes a point (``DelayedParams.ray_feature_convert``).
+RAY_FEATURE_CONVERT = ("linearity", "never")
 
 
 @dataclass(frozen=True)
@@ -111,6 +113,12 @@ class DelayedParams:
     #: forward camera's overconfidence: docs/estimator.md, "Why the ray feature was
     #: overconfident on the forward camera").
     ray_feature_rows: str = "first"
+    #: A ray feature converts to a point by Civera's "linearity" index, or "never": it keeps
+    #: its rows (``ray_feature_rows``) for life, and is listed as a pending feature, not a map
+    #: landmark. Converted, its later bearings are a landmark's (at the conversion's estimate
+    #: under FEJ, no second-order term): on the forward camera and densemap_range15 that is
+    #: where the overconfidence left by the second-order rows came from (docs/estimator.md).
+    ray_feature_convert: str = "linearity"
     #: A full buffer: "decide" forces a decision (the looser forced bound), "thin" only thins
     #: it, so the candidate waits for a pair that passes the quality bound (or is decided when
     #: lost or too old). On a slowly panning camera the buffer fills in 3-5 s of nearly
@@ -118,7 +126,8 @@ class DelayedParams:
     full_buffer: str = "decide"
 
     def __post_init__(self) -> None:
-        require_positive_fields(self, skip=("early", "unpaired", "full_buffer", "ray_feature_rows"))
+        require_positive_fields(self, skip=("early", "unpaired", "full_buffer", "ray_feature_rows",
+                                             "ray_feature_convert"))
         if self.early not in EARLY:
             raise ValueError(f"initializer.early: choose one of {', '.join(EARLY)}, got {self.early!r}")
         if self.unpaired not in UNPAIRED:
@@ -126,6 +135,9 @@ class DelayedParams:
         if self.ray_feature_rows not in RAY_FEATURE_ROWS:
             raise ValueError(f"initializer.ray_feature_rows: choose one of {', '.join(RAY_FEATURE_ROWS)}, "
                              f"got {self.ray_feature_rows!r}")
+        if self.ray_feature_convert not in RAY_FEATURE_CONVERT:
+            raise ValueError(f"initializer.ray_feature_convert: choose one of {', '.join(RAY_FEATURE_CONVERT)}, "
+                             f"got {self.ray_feature_convert!r}")
         if self.full_buffer not in FULL_BUFFER:
             raise ValueError(f"initializer.full_buffer: choose one of {', '.join(FULL_BUFFER)}, got {self.full_buffer!r}")
         if self.alpha_min >= math.pi / 2:
@@ -341,8 +353,12 @@ class DelayedInitializer(Initializer):
 
     def _convert_linear(self, port, ids) -> None:
         """Features left without a candidate (decided without a pair) convert by Civera's
-        linearity index, as in the inverse-depth initializer."""
+        linearity index, as in the inverse-depth initializer (ray features: unless
+        ``ray_feature_convert = "never"``)."""
         assert self.feature_params is not None
+        if self.params.ray_feature_convert == "never" and self.params.unpaired == "ray-feature" \
+                and self.params.early == "none":  # every feature is a ray feature (_fuse_features)
+            return
         for lid in ids:
             if lid in self.features and lid not in self.candidates and idf.is_linear(port, lid, self.feature_params):
                 key, p = idf.convert_feature(port, lid)
