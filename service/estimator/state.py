@@ -338,14 +338,17 @@ class State:
             k += 1
         return out
 
-    def _symmetric_at(self, I: np.ndarray, J: np.ndarray) -> np.ndarray:
-        """Covariance elements at index arrays ``I``, ``J`` (broadcast): the storage's, less the
-        deferred change's."""
+    def _sub_blocks(self, idx: np.ndarray) -> np.ndarray:
+        """The joint covariance of each row of indices ``idx`` (..., m): (..., m, m), the
+        storage's, less the deferred change's (``W[idx] W[idx]^T``, by matmul as in ``cov``: a
+        sum of products per element cost a pair scoring more than its arithmetic)."""
+        I, J = idx[..., :, None], idx[..., None, :]
         row = np.where(I < N_VEHICLE, I, np.maximum(I, J))
         out = self._P[row, I + J - row]
         W = self._pending
         if W is not None:
-            out -= (W[I] * W[J]).sum(axis=-1)
+            Wi = W[idx]
+            out -= Wi @ np.swapaxes(Wi, -1, -2)
         return out
 
     @property
@@ -396,7 +399,7 @@ class State:
         if any(b.size != size for b in blocks):
             raise StateError("means_covs: blocks of different sizes")
         idx = np.array([b.offset for b in blocks], dtype=np.intp).reshape(-1, 1) + np.arange(size)
-        return self._x[idx], self._symmetric_at(idx[:, :, None], idx[:, None, :])
+        return self._x[idx], self._sub_blocks(idx)
 
     def sub_cov(self, idx) -> np.ndarray:
         """The joint covariance of the states ``idx`` (a copy); applies pending prediction only
@@ -404,14 +407,14 @@ class State:
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._symmetric_at(idx[:, None], idx[None, :])
+        return self._sub_blocks(idx)
 
     def sub_covs(self, idx) -> np.ndarray:
         """``sub_cov`` of each row of ``idx`` (k, m), as one (k, m, m) array of copies."""
         idx = np.asarray(idx, dtype=np.intp)
         if idx.size and idx.min() < N_VEHICLE:
             self.flush()
-        return self._symmetric_at(idx[:, :, None], idx[:, None, :])
+        return self._sub_blocks(idx)
 
     # --- prediction --------------------------------------------------------------------------
     def propagate_vehicle(self, xv_next: np.ndarray, F_x: np.ndarray, Q: np.ndarray) -> None:

@@ -74,7 +74,15 @@ def test_every_reader_sees_the_symmetric_covariance_the_upper_triangle_is_never_
     W = rng.standard_normal((st.n, 4)) * 0.01
     st.apply_correction(np.zeros(st.n), W)
     ref = ref - W @ W.T
-    np.testing.assert_allclose(st.P, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    tol = 1e-12 * np.abs(ref).max()
+    # Read before the deferred correction is applied: each reader subtracts it itself.
+    np.testing.assert_allclose(st.sub_covs(idx), np.stack([ref[np.ix_(i, i)] for i in idx]), rtol=0, atol=tol)
+    np.testing.assert_allclose(st.sub_cov(idx[1]), ref[np.ix_(idx[1], idx[1])], rtol=0, atol=tol)
+    np.testing.assert_allclose(st.means_covs([("b", 30)])[1][0], ref[65:67, 65:67], rtol=0, atol=tol)
+    np.testing.assert_allclose(st.cov(("b", 30)), ref[65:67, 65:67], rtol=0, atol=tol)
+    np.testing.assert_allclose(st.columns([3, 70]), ref[:, [3, 70]], rtol=0, atol=tol)
+    assert st._pending is not None  # none of them applied it
+    np.testing.assert_allclose(st.P, ref, rtol=0, atol=tol)
     st.remove_many([("b", 2), ("b", 50)])
     keep = np.r_[0:9, 11:105, 107:st.n + 4]
     Pr = st.P
@@ -198,6 +206,13 @@ def test_pairs_scored_together_equal_the_per_pair_definition():
             np.testing.assert_allclose([p.ix.r1, p.ix.r2, p.ix.parallax], [ix.r1, ix.r2, ix.parallax], rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(p.G_x, G, rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(p.cov, G @ P6 @ G.T + noise, rtol=1e-10, atol=1e-14)
+            G_rel = G - np.hstack([np.zeros((2, 4)), np.eye(2)])  # d(L - p_b)
+            cov_relative = G_rel @ P6 @ G_rel.T + noise
+            np.testing.assert_allclose(p.cov_relative, cov_relative, rtol=1e-10, atol=1e-14)
+            # The score, in closed form, is the trace of that covariance.
+            assert p.score == pytest.approx(np.trace(cov_relative), rel=1e-9)
+            np.testing.assert_array_equal(p.point, p.ix.point)
+            assert p.in_front == ix.in_front
 
 
 def test_pending_decides_again_only_for_a_changed_candidate():

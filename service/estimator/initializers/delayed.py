@@ -145,38 +145,69 @@ class Candidate:
     seen: int = 0
 
 
-@dataclass(slots=True)
-class _PairArrays:
-    """The pairs scored together (``DelayedInitializer._pairs``), stacked; a ``PairEstimate``
-    is one of them, read from here when asked."""
+class _PairBatch:
+    """The pairs scored together (``DelayedInitializer._pairs``): what their Jacobians and
+    covariances are formed from, and those, stacked, formed for every pair of the batch the
+    first time one pair's is asked (most batches only choose a pair: a committed landmark
+    needs its point, not its covariance)."""
 
-    idx: np.ndarray  # (k, 6) the state indices [psi_a, x_a, y_a, psi_b, x_b, y_b]
-    G: np.ndarray  # (k, 2, 6) dL/d(those states)
-    noise: np.ndarray  # (k, 2, 2)
-    cov: np.ndarray  # (k, 2, 2)
-    cov_relative: np.ndarray  # (k, 2, 2)
-    points: np.ndarray  # (k, 2)
+    __slots__ = ("idx", "P6", "trig", "var", "_arrays")
+
+    def __init__(self, idx: np.ndarray, P6: np.ndarray, trig: list, var: list):
+        self.idx = idx  # (k, 6) the state indices [psi_a, x_a, y_a, psi_b, x_b, y_b]
+        self.P6 = P6  # (k, 6, 6) their joint covariance when scored
+        self.trig = trig  # per pair (c1, s1, c2, s2, sin(theta2 - theta1), r1, r2)
+        self.var = var  # per pair the two bearing variances
+        self._arrays: tuple | None = None
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``G`` (k, 2, 6) = dL/d(the six states), the bearing-noise part of the covariance
+        ``noise`` (k, 2, 2), the point's covariance ``cov`` and the same relative to the newer
+        camera ``cov_relative`` (k, 2, 2): ``triangulation.intersect``'s Jacobians and
+        ``G P6 G^T + noise``, vectorized over the pairs."""
+        if self._arrays is None:
+            c1, s1, c2, s2, sn, r1, r2 = np.array(self.trig).T
+            va, vb = np.array(self.var).T
+            G = np.empty((len(self.trig), 2, 6))
+            G[:, 0, 0], G[:, 1, 0] = r1 * c2 / sn, r1 * s2 / sn  # L_th1 = r1 u2 / s
+            G[:, 0, 1], G[:, 0, 2] = -c2 * s1 / sn, c2 * c1 / sn  # L_p1 = u2 n1^T / s
+            G[:, 1, 1], G[:, 1, 2] = -s2 * s1 / sn, s2 * c1 / sn
+            G[:, 0, 3], G[:, 1, 3] = -r2 * c1 / sn, -r2 * s1 / sn  # L_th2 = -r2 u1 / s
+            G[:, 0, 4], G[:, 0, 5] = c1 * s2 / sn, -c1 * c2 / sn  # L_p2 = -u1 n2^T / s
+            G[:, 1, 4], G[:, 1, 5] = s1 * s2 / sn, -s1 * c2 / sn
+            P6 = self.P6
+            L_th1, L_th2 = G[:, :, 0], G[:, :, 3]
+            noise = (va[:, None, None] * L_th1[:, :, None] * L_th1[:, None, :]
+                     + vb[:, None, None] * L_th2[:, :, None] * L_th2[:, None, :])
+            cov = G @ P6 @ G.transpose(0, 2, 1) + noise
+            G_rel = G.copy()
+            G_rel[:, 0, 4] -= 1.0  # d(L - p_b)
+            G_rel[:, 1, 5] -= 1.0
+            cov_relative = G_rel @ P6 @ G_rel.transpose(0, 2, 1) + noise
+            self._arrays = (G, noise, cov, cov_relative)
+        return self._arrays
 
 
 class PairEstimate:
-    """One pair of sightings: the scalars the policies test are attributes; the point's
-    Jacobians and covariances (``ix``, ``idx``, ``G_x``, ``noise``, ``cov``, ``cov_relative``)
-    are read from the pairs' stacked arrays when asked (most pairs are never chosen)."""
+    """One pair of sightings: the scalars the policies test and its point are attributes; the
+    point's Jacobians and covariances (``ix``, ``idx``, ``G_x``, ``noise``, ``cov``,
+    ``cov_relative``) are read from its batch when asked (most pairs are never chosen)."""
 
-    __slots__ = ("a", "b", "parallax", "r1", "r2", "sigma_alpha", "score", "_arrays", "_i", "_ix")
+    __slots__ = ("a", "b", "parallax", "r1", "r2", "sigma_alpha", "score", "_point", "_batch", "_i", "_ix")
 
     def __init__(self, a: Sighting, b: Sighting, parallax: float, r1: float, r2: float, sigma_alpha: float,
-                 score: float, arrays: _PairArrays, i: int):
+                 score: float, point: tuple[float, float], batch: _PairBatch, i: int):
         self.a, self.b = a, b
         self.parallax = parallax  # wrap(theta_b - theta_a), the camera's rotation between them
         self.r1, self.r2 = r1, r2  # signed ranges along the rays of a and b
         self.sigma_alpha = sigma_alpha  # standard deviation of the parallax
         #: Predicted uncertainty of the pair's geometry: trace of the covariance of the point
-        #: relative to the camera (m^2). The vehicle's own position uncertainty is common to
-        #: every pair and carried exactly by the cross-covariances, so it must not veto an
-        #: initialization (after a long drift it would veto all of them).
+        #: relative to the camera (m^2), ``trace(cov_relative)``. The vehicle's own position
+        #: uncertainty is common to every pair and carried exactly by the cross-covariances,
+        #: so it must not veto an initialization (after a long drift it would veto all of them).
         self.score = score
-        self._arrays, self._i = arrays, i
+        self._point = point
+        self._batch, self._i = batch, i
         self._ix: Intersection | None = None
 
     @property
@@ -184,35 +215,44 @@ class PairEstimate:
         return max(self.r1, self.r2)
 
     @property
+    def in_front(self) -> bool:
+        """Both ranges positive: the point lies in front of the camera on both rays."""
+        return self.r1 > 0.0 and self.r2 > 0.0
+
+    @property
+    def point(self) -> np.ndarray:
+        """The rays' intersection (2,), a new array."""
+        return np.array(self._point)
+
+    @property
     def ix(self) -> Intersection:
         if self._ix is None:
-            G = self._arrays.G[self._i]
-            self._ix = Intersection(self._arrays.points[self._i], self.r1, self.r2, self.parallax,
-                                    G[:, 1:3], G[:, 0], G[:, 4:6], G[:, 3])
+            G = self.G_x
+            self._ix = Intersection(self.point, self.r1, self.r2, self.parallax, G[:, 1:3], G[:, 0], G[:, 4:6], G[:, 3])
         return self._ix
 
     @property
     def idx(self) -> np.ndarray:
-        return self._arrays.idx[self._i]
+        return self._batch.idx[self._i]
 
     @property
     def G_x(self) -> np.ndarray:
-        return self._arrays.G[self._i]
+        return self._batch.arrays()[0][self._i]
 
     @property
     def noise(self) -> np.ndarray:
         """The bearing-noise part of the covariance (2, 2)."""
-        return self._arrays.noise[self._i]
+        return self._batch.arrays()[1][self._i]
 
     @property
     def cov(self) -> np.ndarray:
         """The predicted covariance of the point (2, 2)."""
-        return self._arrays.cov[self._i]
+        return self._batch.arrays()[2][self._i]
 
     @property
     def cov_relative(self) -> np.ndarray:
         """The same, of the point relative to the newer camera."""
-        return self._arrays.cov_relative[self._i]
+        return self._batch.arrays()[3][self._i]
 
 
 class DelayedInitializer(Initializer):
@@ -375,7 +415,7 @@ class DelayedInitializer(Initializer):
                     cand.source_id,
                     cand.seen,
                     cand.first_t,
-                    None if best is None else best.ix.point.copy(),
+                    None if best is None else best.point,
                     None if best is None else best.cov.copy(),
                 )
             )
@@ -469,50 +509,39 @@ class DelayedInitializer(Initializer):
         return self._pairs(port, [(a, b)])[0]
 
     def _pairs(self, port, pairs: list[tuple[Sighting, Sighting]]) -> list[PairEstimate | None]:
-        """The candidate point of each pair of sightings and its first-order covariance, all
-        pairs at once (the per-pair numpy calls on 2x6 matrices cost more than the arithmetic):
-        ``triangulation.intersect`` and ``G_x P6 G_x^T + noise`` vectorized over the pairs."""
+        """The candidate point of each pair of sightings and what the policies test, in scalar
+        arithmetic (a numpy call costs more than a pair's arithmetic): ``triangulation.intersect``
+        and the score ``trace(cov_relative)`` in closed form (``pair_score``); the Jacobians and
+        covariances are formed for the whole batch when asked (``_PairBatch``)."""
         if not pairs:
             return []
         idx = np.array([self._pose_idx(port, a) + self._pose_idx(port, b) for a, b in pairs], dtype=np.intp)
-        X = port.x[idx]  # (k, 6): [psi_a, x_a, y_a, psi_b, x_b, y_b]
-        ab = np.array([(a.pan + a.z, b.pan + b.z, a.sigma, b.sigma) for a, b in pairs])
-        th1, th2 = X[:, 0] + ab[:, 0], X[:, 3] + ab[:, 1]
-        sn = np.sin(th2 - th1)
-        ok = np.abs(sn) >= MIN_ABS_SIN
-        sn = np.where(ok, sn, 1.0)
-        c1, s1, c2, s2 = np.cos(th1), np.sin(th1), np.cos(th2), np.sin(th2)
-        dx, dy = X[:, 4] - X[:, 1], X[:, 5] - X[:, 2]
-        r1 = (dx * s2 - dy * c2) / sn
-        r2 = (dx * s1 - dy * c1) / sn
-        k = len(pairs)
-        G = np.empty((k, 2, 6))  # dL/d[psi_a, x_a, y_a, psi_b, x_b, y_b]
-        G[:, 0, 0], G[:, 1, 0] = r1 * c2 / sn, r1 * s2 / sn  # L_th1 = r1 u2 / s
-        G[:, 0, 1], G[:, 0, 2] = -c2 * s1 / sn, c2 * c1 / sn  # L_p1 = u2 n1^T / s
-        G[:, 1, 1], G[:, 1, 2] = -s2 * s1 / sn, s2 * c1 / sn
-        G[:, 0, 3], G[:, 1, 3] = -r2 * c1 / sn, -r2 * s1 / sn  # L_th2 = -r2 u1 / s
-        G[:, 0, 4], G[:, 0, 5] = c1 * s2 / sn, -c1 * c2 / sn  # L_p2 = -u1 n2^T / s
-        G[:, 1, 4], G[:, 1, 5] = s1 * s2 / sn, -s1 * c2 / sn
+        X = port.x[idx].tolist()  # per pair [psi_a, x_a, y_a, psi_b, x_b, y_b]
         P6 = port.sub_covs(idx)  # (k, 6, 6)
-        L_th1, L_th2 = G[:, :, 0], G[:, :, 3]
-        va, vb = ab[:, 2] ** 2, ab[:, 3] ** 2
-        noise = (va[:, None, None] * L_th1[:, :, None] * L_th1[:, None, :]
-                 + vb[:, None, None] * L_th2[:, :, None] * L_th2[:, None, :])
-        cov = G @ P6 @ G.transpose(0, 2, 1) + noise
-        G_rel = G.copy()
-        G_rel[:, 0, 4] -= 1.0  # d(L - p_b)
-        G_rel[:, 1, 5] -= 1.0
-        cov_relative = G_rel @ P6 @ G_rel.transpose(0, 2, 1) + noise
-        var_alpha = P6[:, 0, 0] + P6[:, 3, 3] - 2.0 * P6[:, 0, 3] + va + vb
-        sigma_alpha = np.sqrt(np.maximum(var_alpha, 0.0))
-        points = np.stack([X[:, 1] + r1 * c1, X[:, 2] + r1 * s1], axis=1)
-        arrays = _PairArrays(idx, G, noise, cov, cov_relative, points)
-        score = cov_relative[:, 0, 0] + cov_relative[:, 1, 1]
-        # Scalars converted once for all pairs (per-element numpy indexing costs more).
-        scalars = zip(ok.tolist(), wrap(th2 - th1).tolist(), r1.tolist(), r2.tolist(), sigma_alpha.tolist(),
-                      score.tolist())
-        return [PairEstimate(a, b, alpha, ra, rb, sa, sc, arrays, i) if ok_i else None
-                for i, ((a, b), (ok_i, alpha, ra, rb, sa, sc)) in enumerate(zip(pairs, scalars))]
+        trig, var, out = [], [], []
+        batch = _PairBatch(idx, P6, trig, var)
+        sin, cos = math.sin, math.cos
+        for i, ((a, b), (psi_a, xa, ya, psi_b, xb, yb), P) in enumerate(zip(pairs, X, P6.reshape(-1, 36).tolist())):
+            th1, th2 = psi_a + (a.pan + a.z), psi_b + (b.pan + b.z)
+            sn = sin(th2 - th1)
+            ok = abs(sn) >= MIN_ABS_SIN
+            if not ok:
+                sn = 1.0
+            c1, s1, c2, s2 = cos(th1), sin(th1), cos(th2), sin(th2)
+            dx, dy = xb - xa, yb - ya
+            r1 = (dx * s2 - dy * c2) / sn
+            r2 = (dx * s1 - dy * c1) / sn
+            va, vb = a.sigma * a.sigma, b.sigma * b.sigma
+            trig.append((c1, s1, c2, s2, sn, r1, r2))
+            var.append((va, vb))
+            if not ok:
+                out.append(None)
+                continue
+            sigma_alpha = math.sqrt(max(P[0] + P[21] - 2.0 * P[3] + va + vb, 0.0))
+            score = pair_score(c1, s1, c2, s2, sn, r1, r2, va, vb, P)
+            out.append(PairEstimate(a, b, wrap(th2 - th1), r1, r2, sigma_alpha, score, (xa + r1 * c1, ya + r1 * s1),
+                                    batch, i))
+        return out
 
     def _admissible_stored_pairs(self, port, cand: Candidate) -> list[PairEstimate]:
         pairs = self._pairs(port, list(itertools.combinations(cand.stored, 2)))
@@ -667,20 +696,20 @@ class DelayedInitializer(Initializer):
             key, _ = idf.convert_feature(port, lid)
             first_t, _n = self.features.pop(lid)
             self._discard(port, cand)
-            self._record(port, lid, key, first_t, cand.seen, pair.ix.parallax, pair.ix.point.copy(), trigger)
+            self._record(port, lid, key, first_t, cand.seen, pair.parallax, pair.point, trigger)
             return [_status(port.t, lid, "initialized")] if current is not None else []
         if port.map_full():
             self.counters["map_full"] += 1
             self._discard(port, cand)
             return [_status(port.t, lid, "map_full")]
         key = ("lm", lid)
-        point_from_pair = pair.ix.point.copy()
+        point_from_pair = pair.point
         statuses = self._commit_rays(port, cand, pair, current, key)
         if statuses is None:  # no solution of the rays: the pair's Gaussian, as the paper does
             self.counters["committed_from_pair"] += 1
             statuses = self._commit_pair(port, cand, pair, key)
         self._discard(port, cand)
-        self._record(port, lid, key, cand.first_t, cand.seen, pair.ix.parallax, point_from_pair, trigger)
+        self._record(port, lid, key, cand.first_t, cand.seen, pair.parallax, point_from_pair, trigger)
         if current is not None:
             statuses.append(_status(port.t, lid, "initialized"))
         return statuses
@@ -707,7 +736,7 @@ class DelayedInitializer(Initializer):
     def _commit_pair(self, port, cand, pair: PairEstimate, key) -> list[MeasurementStatus]:
         """The landmark from the pair's Gaussian (linearized at its intersection); the bearings
         not used by the pair carry information too: fused against their clones."""
-        port.add_block(key, pair.ix.point, pair.idx, pair.G_x, pair.noise)
+        port.add_block(key, pair.point, pair.idx, pair.G_x, pair.noise)
         rest = [s for s in cand.stored if s is not pair.a and s is not pair.b]
         return port.fuse(port.bearing_rows(cand.source_id, "stored", [s.z for s in rest], [s.pan for s in rest],
                                            [s.sigma**2 for s in rest], [s.clone for s in rest], key))
@@ -728,7 +757,7 @@ class DelayedInitializer(Initializer):
         linear (tested), with every Jacobian at ``L*``. ``None`` if the rays have no solution in
         front of the cameras within the range bounds."""
         sights = cand.stored + ([current] if current is not None else [])
-        point = self._ray_solution(port, sights, pair.ix.point)
+        point = self._ray_solution(port, sights, pair.point)
         if point is None:
             return None
         n = len(sights)
@@ -800,6 +829,27 @@ RAY_ITERATIONS = 10
 #: Joint chi-square probability a marginalized candidate's rows must pass together (one
 #: inconsistent id must not move the poses: per row, the filter's gate would let it in part).
 MARGINALIZE_GATE = 0.99
+
+
+def pair_score(c1, s1, c2, s2, sn, r1, r2, va, vb, P) -> float:
+    """``trace(cov_relative)`` of a pair (``_PairBatch.arrays``) in closed form, from its rays'
+    directions ``u = (c, s)``, ``sn = sin(theta2 - theta1)``, its ranges, its bearing variances
+    and the joint covariance ``P`` (36 numbers, row-major) of ``[psi_a, x_a, y_a, psi_b, x_b,
+    y_b]``. Since ``L_p1 + L_p2 = I``, the point relative to the newer camera moves by
+    ``(A u2 - B u1) / sn`` with ``A = r1 t1 + n1 . (p_a - p_b)`` and ``B = r2 t2`` (``t``: each
+    ray's angle error, heading and bearing); the trace is ``E|.|^2``."""
+    var_t1, var_t2 = P[0] + va, P[21] + vb
+    # q = n1 . (p_a - p_b), n1 = (-s1, c1): its variance and covariances with the headings.
+    var_dx = P[7] + P[28] - 2.0 * P[10]
+    var_dy = P[14] + P[35] - 2.0 * P[17]
+    cov_dxdy = P[8] + P[29] - P[11] - P[16]
+    var_q = s1 * s1 * var_dx - 2.0 * s1 * c1 * cov_dxdy + c1 * c1 * var_dy
+    cov_t1_q = c1 * (P[2] - P[5]) - s1 * (P[1] - P[4])
+    cov_t2_q = c1 * (P[15] - P[33]) - s1 * (P[9] - P[27])
+    var_A = r1 * r1 * var_t1 + 2.0 * r1 * cov_t1_q + var_q
+    var_B = r2 * r2 * var_t2
+    cov_AB = r2 * (r1 * P[3] + cov_t2_q)
+    return (var_A + var_B - 2.0 * (c1 * c2 + s1 * s2) * cov_AB) / (sn * sn)
 
 
 @functools.lru_cache(maxsize=256)

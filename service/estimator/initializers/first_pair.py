@@ -10,7 +10,7 @@ class FirstPairInitializer(DelayedInitializer):
 
     def admissible(self, pair: PairEstimate) -> bool:
         # Geometric validity only: the rays meet in front of the camera.
-        return pair.ix.in_front
+        return pair.in_front
 
     def choose(self, pairs, forced):
         return pairs[0] if pairs else None
