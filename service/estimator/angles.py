@@ -14,8 +14,13 @@ def wrap(a):
         w = np.mod(a + math.pi, TWO_PI) - math.pi
         w[w == -math.pi] = math.pi
         return w
-    w = math.fmod(a + math.pi, TWO_PI)
+    return wrap_float(a)
+
+
+def wrap_float(a: float, _fmod=math.fmod, _pi=math.pi) -> float:
+    """``wrap`` of a float, without the type test (for loops of scalar arithmetic)."""
+    w = _fmod(a + _pi, TWO_PI)
     if w < 0.0:
         w += TWO_PI
-    w -= math.pi
-    return math.pi if w == -math.pi else w
+    w -= _pi
+    return _pi if w == -_pi else w

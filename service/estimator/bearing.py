@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from .angles import wrap
+from .angles import wrap, wrap_float
 
 
 def predict(pose, landmark, pan: float, jacobians: bool = True):
@@ -20,7 +20,7 @@ def predict(pose, landmark, pan: float, jacobians: bool = True):
     psi, x, y = pose
     dx = landmark[0] - x
     dy = landmark[1] - y
-    z = wrap(math.atan2(dy, dx) - psi - pan)
+    z = wrap_float(math.atan2(dy, dx) - psi - pan)
     if not jacobians:
         return z
     q = dx * dx + dy * dy

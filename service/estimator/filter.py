@@ -17,7 +17,7 @@ import numpy as np
 
 from ..samples import BearingFrame, SampleError
 from . import bearing, iterated, observability, relinearize
-from .angles import wrap
+from .angles import wrap, wrap_float
 from .bearing_update import BearingUpdate
 from .initializers.base import InitRecord, Initializer, Pending
 from .measurement import MotionModel, UpdateModel
@@ -377,7 +377,7 @@ class EkfSlam:
         else:
             _, Z_pose, Z_l = bearing.predict(pose_lin, lm_lin, pan)
         idx = np.array([*pose_idx, lm_off, lm_off + 1])
-        return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap(z - z_hat), R)
+        return Row(source_id, kind, idx, np.concatenate([Z_pose, Z_l]), wrap_float(z - z_hat), R)
 
     def bearing_at(self, z, pan, clone_key, point):
         """A bearing from the vehicle (``clone_key`` None) or a clone to ``point``, a landmark

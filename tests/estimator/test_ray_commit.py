@@ -15,7 +15,7 @@ from service.estimator import bearing
 from service.estimator.angles import wrap
 from service.estimator.filter import EkfSlam, FilterConfig
 from service.estimator.initializers.constrained import ConstrainedInitializer
-from service.estimator.initializers.delayed import Candidate, Sighting
+from service.estimator.initializers.delayed import Candidate, Sighting, _ray_residuals
 
 from .numdiff import jacobian
 
@@ -110,3 +110,27 @@ def test_bearing_at_jacobians_against_numerical_differentiation(jacobians):
     np.testing.assert_allclose(Z_l, jacobian(lambda L: bearing.predict(lin, L, s.pan, jacobians=False), point,
                                              angular_output=True)[0], atol=1e-8)
     assert innovation == pytest.approx(wrap(s.z - bearing.predict(pose, point, s.pan, jacobians=False)))
+
+
+def test_the_rays_normal_equations_against_numerical_differentiation():
+    # _ray_residuals in scalar arithmetic: J^T W J and -J^T W r of the weighted rays, with J the
+    # numerical Jacobian of the residuals; a ray across the +-pi cut checks the wrap.
+    rng = np.random.default_rng(5)
+    cams = rng.uniform(-10.0, 10.0, (6, 2))
+    L = np.array([3.0, -40.0])
+    angles = np.arctan2(L[1] - cams[:, 1], L[0] - cams[:, 0]) + rng.normal(0.0, 0.02, 6)
+    angles[0] = math.pi + 0.01  # residual near the cut
+    weights = rng.uniform(0.5, 2.0, 6) * 1e4
+    rays = [(float(a), float(c[0]), float(c[1]), float(w)) for a, c, w in zip(angles, cams, weights)]
+
+    def residuals(p):
+        return wrap(angles - np.arctan2(p[1] - cams[:, 1], p[0] - cams[:, 0]))
+
+    cost, (a, b, c, gx, gy, q_min, q_max, r_max) = _ray_residuals(rays, *L)
+    J = jacobian(residuals, L, angular_output=True)
+    r = residuals(L)
+    np.testing.assert_allclose([[a, b], [b, c]], J.T @ (weights[:, None] * J), rtol=1e-6)
+    np.testing.assert_allclose([gx, gy], -J.T @ (weights * r), rtol=1e-6)
+    assert cost == pytest.approx(float(weights @ (r * r)), rel=1e-12)
+    d2 = ((L - cams) ** 2).sum(axis=1)
+    assert (q_min, q_max, r_max) == pytest.approx((d2.min(), d2.max(), np.abs(r).max()), rel=1e-12)

@@ -35,7 +35,7 @@ from scipy.linalg.lapack import dgeqrf, dgesv, dorgqr
 from scipy.special import gammaincinv
 
 from .. import inverse_depth as idp
-from ..angles import wrap
+from ..angles import wrap, wrap_float
 from ..triangulation import MIN_ABS_SIN, Intersection
 from ..updater import MeasurementStatus
 from ..vehicle import POSE
@@ -779,56 +779,70 @@ class DelayedInitializer(Initializer):
         """Gauss-Newton point of the rays from the poses' latest estimates (the least-squares
         intersection), started at ``start``; ``None`` unless it lies in front of every camera
         within ``[r_min, r_max]``. The point is 2-D: each step solves its 2x2 normal equations
-        in closed form (numpy's ``solve`` cost more than the rest of a step)."""
-        poses = port.x[np.array([self._pose_idx(port, s) for s in sights], dtype=np.intp)]
-        cams = poses[:, 1:].T.copy()  # (2, k): the cameras' positions
-        rays = poses[:, 0] + np.array([s.pan + s.z for s in sights])
-        w2 = np.array([1.0 / s.sigma**2 for s in sights])
-
-        def residuals(Lx, Ly):
-            d = np.array([[Lx], [Ly]]) - cams  # (2, k): [dx, dy] of each ray
-            return wrap(rays - np.arctan2(d[1], d[0])), d
-
+        in closed form, in scalar arithmetic (a candidate's ~17 rays: numpy's calls cost more
+        than the arithmetic)."""
+        x = port.x[np.array([self._pose_idx(port, s) for s in sights], dtype=np.intp)].tolist()
+        # Per ray: its angle in the world (heading + pan + bearing), its camera, its weight.
+        rays = [(psi + (s.pan + s.z), cx, cy, 1.0 / (s.sigma * s.sigma)) for (psi, cx, cy), s in zip(x, sights)]
         Lx, Ly = float(start[0]), float(start[1])
-        r, d = residuals(Lx, Ly)
-        cost = float(w2 @ (r * r))
+        cost, normal = _ray_residuals(rays, Lx, Ly)
         for _ in range(RAY_ITERATIONS):
-            q = np.add.reduce(d * d)  # dx^2 + dy^2
-            # d bearing / d L = [-dy, dx] / q, one column per ray; the signs are applied to the
-            # sums below (exact), so one division makes it.
-            Z = d[::-1] / q
-            Z_w = Z * w2
-            (a, b), (_, c) = (Z_w @ Z.T).tolist()
-            gx, gy = (Z_w @ r).tolist()
-            b, gx = -b, -gx
+            a, b, c, gx, gy, q_min, _, _ = normal
             det = a * c - b * b
             if not (det > 0.0 and math.isfinite(det)):  # parallel rays: no point
                 return None
             sx, sy = (c * gx - b * gy) / det, (a * gy - b * gx) / det
             for _ in range(6):  # halve a step that does not lower the cost
-                r_new, d_new = residuals(Lx + sx, Ly + sy)
-                cost_new = float(w2 @ (r_new * r_new))
+                cost_new, normal_new = _ray_residuals(rays, Lx + sx, Ly + sy)
                 if cost_new <= cost:
                     break
                 sx, sy = 0.5 * sx, 0.5 * sy
             else:
                 break
-            Lx, Ly, r, d, cost = Lx + sx, Ly + sy, r_new, d_new, cost_new
-            if math.hypot(sx, sy) < 1e-6 * math.sqrt(float(q.min())):
+            Lx, Ly, normal, cost = Lx + sx, Ly + sy, normal_new, cost_new
+            if math.hypot(sx, sy) < 1e-6 * math.sqrt(q_min):
                 break
-        dist = np.hypot(d[0], d[1])
+        *_, q_min, q_max, r_max = normal
         p = self.params
-        if not (math.isfinite(Lx) and math.isfinite(Ly) and float(np.abs(r).max()) < math.pi / 2
-                and float(dist.min()) >= p.r_min and float(dist.max()) <= p.r_max):
+        if not (math.isfinite(Lx) and math.isfinite(Ly) and r_max < math.pi / 2
+                and math.sqrt(q_min) >= p.r_min and math.sqrt(q_max) <= p.r_max):
             return None
         return np.array([Lx, Ly])
-
 
 #: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
 RAY_ITERATIONS = 10
 #: Joint chi-square probability a marginalized candidate's rows must pass together (one
 #: inconsistent id must not move the poses: per row, the filter's gate would let it in part).
 MARGINALIZE_GATE = 0.99
+
+
+def _ray_residuals(rays: list[tuple[float, float, float, float]], Lx: float, Ly: float):
+    """The rays' weighted squared residuals at ``(Lx, Ly)`` (``rays``: angle, camera x and y,
+    weight) and what a Gauss-Newton step from there needs: ``(a, b, c, gx, gy)`` of its normal
+    equations ``[[a, b], [b, c]] s = [gx, gy]`` (``J^T W J`` and ``-J^T W r``), and the least
+    and largest squared distance and the largest absolute residual."""
+    cost = a = b = c = gx = gy = r_max = 0.0
+    q_min, q_max = math.inf, 0.0
+    for theta, cx, cy, w in rays:
+        dx, dy = Lx - cx, Ly - cy
+        r = wrap_float(theta - math.atan2(dy, dx))
+        cost += w * r * r
+        q = dx * dx + dy * dy
+        # d residual / d L = [dy, -dx] / q; the signs are applied to b and gx (exact).
+        zx, zy = dy / q, dx / q
+        wx, wy = w * zx, w * zy
+        a += wx * zx
+        b += wx * zy
+        c += wy * zy
+        gx += wx * r
+        gy += wy * r
+        if q < q_min:
+            q_min = q
+        if q > q_max:
+            q_max = q
+        if abs(r) > r_max:
+            r_max = abs(r)
+    return cost, (a, -b, c, -gx, gy, q_min, q_max, r_max)
 
 
 def pair_score(c1, s1, c2, s2, sn, r1, r2, va, vb, P) -> float:
