@@ -293,16 +293,22 @@ def targets(res: dict) -> list[tuple[str, str, bool | None]]:
     return out
 
 
-def causes(r: dict) -> str:
-    c = {k: v for k, v in (r.get("miss_causes") or {}).items() if v}
-    return ", ".join(f"{k} {v}" for k, v in c.items()) or "-"
+def causes(r: dict, key: str = "miss_causes") -> str:
+    c = {k: v for k, v in (r.get(key) or {}).items() if v}
+    text = ", ".join(f"{k} {v}" for k, v in c.items()) or "-"
+    if c and r.get("vcpu_away_in_misses_ms") is not None:
+        text += f"; a virtual CPU away {fmt(r['vcpu_away_in_misses_ms'])} ms of them"
+    return text
 
 
 def null_loop(r: dict) -> str:
     z = r.get("null_loop") or {}
     if "deadline_misses" not in z:
         return "-"
-    return f"{z['deadline_misses']} misses of {z['ticks']} ticks, {fmt(z['max_late_ms'])} ms late at most"
+    text = f"{z['deadline_misses']} misses of {z['ticks']} ticks, {fmt(z['max_late_ms'])} ms late at most"
+    if z.get("by_cause"):  # runs before the empty loop attributed its misses have none
+        text += f" ({causes(z, 'by_cause')})"
+    return text
 
 
 def markdown(res: dict, made: list[str], cmd: str) -> str:
@@ -383,8 +389,11 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
                      f"{fmt(si['median'])} / {fmt(si['p99'])} / {fmt(si['max'])} | {si['over_20ms']} of {si['count']} |")
         L += ["", "By cause (service/misses.py): `step` the loop's own step ran past the tick, `gc` a garbage "
               "collection, `other_threads` the process's other threads ran while the loop waited (the fusion "
-              "worker holding the GIL, or the loop's core taken), `scheduler` the process hardly ran at all (the "
-              "cores went to other processes, or to the virtual machine's host). The empty loop "
+              "worker holding the GIL, or the loop's core taken), `scheduler` the process hardly ran and the guest's "
+              "CPUs went to other processes, `host` the process hardly ran and a virtual CPU was away for half the delay (the guest's CPU accounting covers less "
+              "than the wall time: the host ran something else or paused the machine; the total is given beside). "
+              "Runs measured before the `host` cause existed count those as "
+              "`scheduler`. The empty loop "
               "(bench/null_loop.py) ticks at 100 Hz beside the service over the same window, doing nothing, and "
               "counts its misses by the same rule: what this computer alone costs any loop. Service runs with "
               f"`loop.realtime_priority={res.get('realtime_priority', 0)}` (the empty loop with the same priority)."]

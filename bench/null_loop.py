@@ -2,13 +2,15 @@
 
 It waits for its ticks the way the service's loop does (``asyncio.wait`` with a timeout, at
 100 Hz) and counts a miss by the same rule (woken more than a period after the tick fell due),
-but runs no work at all. Run beside the service (bench/perf_service.py starts it for the same
+attributed by the same MissLog (service/misses.py: the scheduler, or the host when the loop
+thread did not even wait for a core), but runs no work at all. Run beside the service (bench/perf_service.py starts it for the same
 window), its misses are what this computer's scheduler costs any process: the floor under the
 service's own figure.
 
     python bench/null_loop.py --seconds 60 [--warmup 4] [--rate 100] [--realtime-priority 10]
 
-prints one JSON line: ticks, misses, the largest lateness, and the latest misses' lateness.
+prints one JSON line: ticks, misses by cause, the largest lateness, how long a virtual CPU
+was away over the misses, and the latest misses.
 """
 from __future__ import annotations
 
@@ -20,7 +22,9 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from service.misses import set_realtime  # noqa: E402
+import time  # noqa: E402
+
+from service.misses import KernelClocks, MissLog, set_realtime  # noqa: E402
 
 
 async def tick(seconds: float, warmup: float, rate: float) -> dict:
@@ -32,7 +36,7 @@ async def tick(seconds: float, warmup: float, rate: float) -> dict:
     next_tick = loop.time()
     ticks = misses = 0
     worst = 0.0
-    late: list[float] = []
+    log = MissLog(clocks=KernelClocks())
     waiter = asyncio.ensure_future(never.wait())
     while loop.time() < t_end:
         delay = next_tick - loop.time()
@@ -43,13 +47,16 @@ async def tick(seconds: float, warmup: float, rate: float) -> dict:
         worst = max(worst, lateness)
         if lateness > period:
             misses += 1
-            late.append(round(1000 * lateness, 2))
+            log.miss(lateness, period, worker_busy=False)
             next_tick = now
+        log.step_done(time.perf_counter(), time.thread_time(), "nothing")
         ticks += 1
         next_tick += period
     waiter.cancel()
+    stats = log.stats()
     return {"ticks": ticks, "deadline_misses": misses, "max_late_ms": round(1000 * worst, 3),
-            "latest_late_ms": late[-8:]}
+            "by_cause": stats["by_cause"], "vcpu_away_in_misses_ms": stats["vcpu_away_in_misses_ms"],
+            "latest_late_ms": [m["late_ms"] for m in stats["latest"]], "latest": stats["latest"]}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -178,6 +178,8 @@ def run_service(n: int, seconds: float, warmup: float = 4.0, seed: int = 0, prog
     by0 = first.get("misses", {}).get("by_cause", {})
     by1 = last.get("misses", {}).get("by_cause", {})
     miss_causes = {k: v - by0.get(k, 0) for k, v in by1.items()}
+    away_ms = (last.get("misses", {}).get("vcpu_away_in_misses_ms", 0.0)
+                - first.get("misses", {}).get("vcpu_away_in_misses_ms", 0.0))
     recv = np.array([s[0] for s in states])
     st_t = np.array([np.nan if s[1] is None else s[1] for s in states])
     in_window = (recv >= w0) & (recv <= w1)
@@ -201,6 +203,7 @@ def run_service(n: int, seconds: float, warmup: float = 4.0, seed: int = 0, prog
         "ticks": ticks,
         "deadline_misses": misses,
         "miss_causes": miss_causes,  # service/misses.py: what held the loop
+        "vcpu_away_in_misses_ms": round(away_ms, 1),  # how long a virtual CPU was away over those misses
         "latest_misses": [m for m in last.get("misses", {}).get("latest", []) if m.get("at", w0) >= w0],
         "null_loop": null_loop,  # bench/null_loop.py: an empty loop's misses in the same window
         "gc": last.get("gc"),

@@ -26,7 +26,7 @@ from .config import ServiceConfig
 from .engine import Engine, RateLimitedLog
 from .health import Flag
 from .inputs import Inputs
-from .misses import GcPauses, MissLog, clear_realtime, set_realtime, settle_heap, unsettle_heap
+from .misses import GcPauses, KernelClocks, MissLog, clear_realtime, set_realtime, settle_heap, unsettle_heap
 from .outputs import Outputs
 from .recording import Recorder
 from .sensors import Registry
@@ -311,6 +311,7 @@ class Service:
         if self.realtime.startswith("refused"):
             log.warning("loop.realtime_priority=%d %s: the loop runs under the normal scheduler",
                         self._realtime_priority, self.realtime)
+        self.misses.use_clocks(KernelClocks())  # this thread's run-delay: the host or the scheduler
         self._t_start = time.monotonic()
         self._next_map = self._next_diag = 0.0
         next_tick = loop.time()
@@ -348,6 +349,7 @@ class Service:
                     self.ticks += 1
                     next_tick += period
         finally:
+            self.misses.use_clocks(None)
             unsettle_heap()
             if self.realtime.startswith("fifo"):
                 clear_realtime()

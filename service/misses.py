@@ -7,10 +7,16 @@ end of its last step and that wake the loop thread was only waiting, so the time
 - ``gc``: a garbage collection (in either thread: it holds the GIL) covered most of the delay;
 - ``other_threads``: the process's other threads kept a core busy meanwhile: the fusion worker
   holding the GIL (a C call that does not release it), or the loop's own core taken from it;
-- ``scheduler``: the process hardly ran at all: the cores went to other processes (or, in a
-  virtual machine, to the host).
+- ``host``: the process hardly ran, and a virtual CPU was away for half the delay or more: the
+  guest's own CPU accounting (/proc/stat, every field but steal) covers less than the wall time
+  on it. In a virtual machine that is the host running something else, or pausing the machine,
+  reported as steal or (as on this project's development VM) not at all;
+- ``scheduler``: the process hardly ran, and the cores went to other processes of the guest (the
+  loop thread's run-delay, from the kernel's schedstat, is recorded beside it; it grows in a
+  pause of the whole machine too, so it does not decide).
 
-The process CPU time over the delay tells the last two apart. The counts and the latest misses
+The process CPU time over the delay tells ``other_threads`` from the last two, and the CPU
+accounting tells those apart (where /proc/stat is missing, both are ``scheduler``). The counts and the latest misses
 go into the diagnostics, so a miss in the field says where to look. The remedies are here too:
 the heap frozen at start (``settle_heap``: a full collection then scans only what the run
 allocated, not the interpreter's and the libraries' objects) and, where allowed, a real-time
@@ -21,10 +27,75 @@ from __future__ import annotations
 
 import gc
 import os
+import threading
 import time
 from collections import deque
 
-CAUSES = ("step", "gc", "other_threads", "scheduler")
+CAUSES = ("step", "gc", "other_threads", "scheduler", "host")
+
+
+class KernelClocks:
+    """What the kernel says the calling thread and the machine did: the thread's run-delay
+    (seconds runnable but not running, /proc/<pid>/task/<tid>/schedstat) and each CPU's time as
+    the guest accounted it (/proc/stat: every field but steal, and steal). Opened in the thread
+    it measures; a missing or unreadable file reads None. ``pread`` on open files: about 1 us and
+    8 us here. The paths are parameters so a test can stand in for the host."""
+
+    def __init__(self, schedstat: str | None = None, stat: str = "/proc/stat") -> None:
+        self._sched = _open(schedstat or f"/proc/self/task/{threading.get_native_id()}/schedstat")
+        self._stat = _open(stat)
+        self._hz = float(os.sysconf("SC_CLK_TCK")) if hasattr(os, "sysconf") else 100.0
+
+    def run_delay_s(self) -> float | None:
+        if self._sched is None:
+            return None
+        try:
+            return int(os.pread(self._sched, 64, 0).split()[1]) * 1e-9
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def cpu_times(self) -> list[tuple[float, float]] | None:
+        """Per CPU: (seconds accounted to anything but steal, seconds of steal)."""
+        if self._stat is None:
+            return None
+        try:
+            out = []
+            for line in os.pread(self._stat, 8192, 0).split(b"\n"):
+                if not line.startswith(b"cpu") or line.startswith(b"cpu "):
+                    continue  # "cpuN user nice system idle iowait irq softirq steal ...", ticks
+                f = line.split()
+                ticks = [int(v) for v in f[1:9]]
+                out.append((sum(ticks[:7]) / self._hz, ticks[7] / self._hz))
+            return out or None
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def close(self) -> None:
+        for fd in (self._sched, self._stat):
+            if fd is not None:
+                os.close(fd)
+        self._sched = self._stat = None
+
+
+def _open(path: str) -> int | None:
+    try:
+        return os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+
+
+def _away(now: list[tuple[float, float]] | None, then: list[tuple[float, float]] | None,
+          wall_s: float) -> tuple[float | None, float | None]:
+    """The longest time a CPU was not running the guest over ``wall_s`` (wall time less what the
+    guest accounted to it; steal included), and the steal summed over the CPUs."""
+    if now is None or then is None or len(now) != len(then):
+        return None, None
+    away = max(max(0.0, wall_s - (a1 - a0)) for (a1, _), (a0, _) in zip(now, then))
+    return away, sum(max(0.0, s1 - s0) for (_, s1), (_, s0) in zip(now, then))
+
+
+def _ms(v: float | None) -> float | None:
+    return None if v is None else round(1000 * v, 2)
 
 
 class GcPauses:
@@ -70,25 +141,33 @@ class GcPauses:
                 "max_ms": round(1000 * self.max_s, 3)}
 
 
-def attribute(late_s: float, own_s: float, gc_s: float, cpu_share: float) -> str:
+def attribute(late_s: float, own_s: float, gc_s: float, cpu_share: float,
+              away_s: float | None = None) -> str:
     """The cause of a miss ``late_s`` late: the loop's own step if it ran past the due time for
     half the delay or more, else a collection covering half of it, else the process's other
-    threads if the process kept half a core busy, else the scheduler."""
+    threads if the process kept half a core busy, else the host if a virtual CPU was away for
+    half the delay (known from the CPU accounting), else the scheduler."""
     if own_s >= 0.5 * late_s:
         return "step"
     if gc_s >= 0.5 * late_s:
         return "gc"
     if cpu_share >= 0.5:
         return "other_threads"
+    if away_s is not None and away_s >= 0.5 * late_s:
+        return "host"
     return "scheduler"
 
 
 class MissLog:
     """Counts the misses by cause and keeps the latest ones for the diagnostics."""
 
-    def __init__(self, gc_pauses: GcPauses | None = None, keep: int = 8):
+    def __init__(self, gc_pauses: GcPauses | None = None, keep: int = 8, clocks: KernelClocks | None = None):
         self.gc = gc_pauses
+        self.clocks = clocks  # opened in the loop thread (by ``use_clocks``), or none
         self.by_cause = dict.fromkeys(CAUSES, 0)
+        self.away_in_misses_s = 0.0  # how long a virtual CPU was away over the missed delays
+        self._run_delay_at_end: float | None = None
+        self._cpus_at_end: list[tuple[float, float]] | None = None
         self.latest: deque = deque(maxlen=keep)
         self._step_end = time.perf_counter()
         self._cpu_at_end = time.process_time()
@@ -105,6 +184,16 @@ class MissLog:
         self._step_s = self._step_end - started
         self._step_cpu_s = time.thread_time() - thread_cpu_at_start
         self._step_what = what
+        if self.clocks is not None:
+            self._run_delay_at_end = self.clocks.run_delay_s()
+            self._cpus_at_end = self.clocks.cpu_times()
+
+    def use_clocks(self, clocks: KernelClocks | None) -> None:
+        """Measure the run-delay of the calling thread from now on (call it in the loop's thread)."""
+        if self.clocks is not None:
+            self.clocks.close()
+        self.clocks = clocks
+        self._run_delay_at_end = self._cpus_at_end = None
 
     def miss(self, late_s: float, period_s: float, worker_busy: bool) -> str:
         """A miss, detected on waking ``late_s`` after the tick fell due: attribute and count it."""
@@ -116,9 +205,16 @@ class MissLog:
         idle = max(now - idle_from, 1e-9)
         gc_s = self.gc.within(due, now) if self.gc is not None else 0.0
         cpu_share = (cpu - self._cpu_at_end) / max(now - self._step_end, 1e-9)
-        cause = attribute(late_s, own, gc_s, cpu_share)
+        run_delay = away = steal = None
+        if self.clocks is not None:
+            rd = self.clocks.run_delay_s()
+            run_delay = None if rd is None or self._run_delay_at_end is None else max(0.0, rd - self._run_delay_at_end)
+            away, steal = _away(self.clocks.cpu_times(), self._cpus_at_end, now - self._step_end)
+        cause = attribute(late_s, own, gc_s, cpu_share, away)
         self.by_cause[cause] += 1
+        self.away_in_misses_s += away or 0.0
         self.latest.append({
+            "run_delay_ms": _ms(run_delay), "vcpu_away_ms": _ms(away), "steal_ms": _ms(steal),
             "at": round(time.monotonic(), 3), "cause": cause, "late_ms": round(1000 * late_s, 2), "gc_ms": round(1000 * gc_s, 2),
             "idle_ms": round(1000 * idle, 2), "cpu_share": round(cpu_share, 2),
             "worker_busy": worker_busy, "previous_step_ms": round(1000 * self._step_s, 2),
@@ -127,7 +223,8 @@ class MissLog:
         return cause
 
     def stats(self) -> dict:
-        return {"by_cause": dict(self.by_cause), "latest": list(self.latest)}
+        return {"by_cause": dict(self.by_cause), "vcpu_away_in_misses_ms": round(1000 * self.away_in_misses_s, 1),
+                "latest": list(self.latest)}
 
 
 def settle_heap() -> None:
