@@ -153,7 +153,7 @@ class _PairBatch:
 
     __slots__ = ("idx", "P6", "trig", "var", "_arrays")
 
-    def __init__(self, idx: np.ndarray, P6: np.ndarray, trig: list, var: list):
+    def __init__(self, idx: np.ndarray, P6: np.ndarray, trig: list[tuple[float, ...]], var: list[tuple[float, float]]):
         self.idx = idx  # (k, 6) the state indices [psi_a, x_a, y_a, psi_b, x_b, y_b]
         self.P6 = P6  # (k, 6, 6) their joint covariance when scored
         self.trig = trig  # per pair (c1, s1, c2, s2, sin(theta2 - theta1), r1, r2)
@@ -518,7 +518,9 @@ class DelayedInitializer(Initializer):
         idx = np.array([self._pose_idx(port, a) + self._pose_idx(port, b) for a, b in pairs], dtype=np.intp)
         X = port.x[idx].tolist()  # per pair [psi_a, x_a, y_a, psi_b, x_b, y_b]
         P6 = port.sub_covs(idx)  # (k, 6, 6)
-        trig, var, out = [], [], []
+        trig: list[tuple[float, ...]] = []
+        var: list[tuple[float, float]] = []
+        out: list[PairEstimate | None] = []
         batch = _PairBatch(idx, P6, trig, var)
         sin, cos = math.sin, math.cos
         for i, ((a, b), (psi_a, xa, ya, psi_b, xb, yb), P) in enumerate(zip(pairs, X, P6.reshape(-1, 36).tolist())):
