@@ -3,20 +3,20 @@
 A tick is missed when the loop wakes more than a period after the tick was due. Between the
 end of its last step and that wake the loop thread was only waiting, so the time went to one of:
 
+- ``host``: a virtual CPU was away for half the delay or more, over the previous step and the
+  wait after it: the guest's own CPU accounting (/proc/stat, every field but steal) covers less
+  than the wall time on it. In a virtual machine that is the host running something else, or
+  pausing the machine, reported as steal or (as on this project's development VM) not at all;
 - ``step``: the loop's own previous step was still running when the tick fell due;
 - ``gc``: a garbage collection (in either thread: it holds the GIL) covered most of the delay;
 - ``other_threads``: the process's other threads kept a core busy meanwhile: the fusion worker
   holding the GIL (a C call that does not release it), or the loop's own core taken from it;
-- ``host``: the process hardly ran, and a virtual CPU was away for half the delay or more: the
-  guest's own CPU accounting (/proc/stat, every field but steal) covers less than the wall time
-  on it. In a virtual machine that is the host running something else, or pausing the machine,
-  reported as steal or (as on this project's development VM) not at all;
 - ``scheduler``: the process hardly ran, and the cores went to other processes of the guest (the
   loop thread's run-delay, from the kernel's schedstat, is recorded beside it; it grows in a
   pause of the whole machine too, so it does not decide).
 
-The process CPU time over the delay tells ``other_threads`` from the last two, and the CPU
-accounting tells those apart (where /proc/stat is missing, both are ``scheduler``). The counts and the latest misses
+The process CPU time over the delay tells ``other_threads`` from ``scheduler`` (where /proc/stat
+is missing, a host's pause is ``scheduler`` too, or ``step`` if it fell inside one). The counts and the latest misses
 go into the diagnostics, so a miss in the field says where to look. The remedies are here too:
 the heap frozen at start (``settle_heap``: a full collection then scans only what the run
 allocated, not the interpreter's and the libraries' objects) and, where allowed, a real-time
@@ -143,18 +143,19 @@ class GcPauses:
 
 def attribute(late_s: float, own_s: float, gc_s: float, cpu_share: float,
               away_s: float | None = None) -> str:
-    """The cause of a miss ``late_s`` late: the loop's own step if it ran past the due time for
-    half the delay or more, else a collection covering half of it, else the process's other
-    threads if the process kept half a core busy, else the host if a virtual CPU was away for
-    half the delay (known from the CPU accounting), else the scheduler."""
+    """The cause of a miss ``late_s`` late: the host if a virtual CPU was away for half the delay
+    (known from the CPU accounting over the previous step and the wait: a pause inside a step
+    makes the step long too), else the loop's own step if it ran past the due time for half the
+    delay or more, else a collection covering half of it, else the process's other threads if
+    the process kept half a core busy, else the scheduler."""
+    if away_s is not None and away_s >= 0.5 * late_s:
+        return "host"
     if own_s >= 0.5 * late_s:
         return "step"
     if gc_s >= 0.5 * late_s:
         return "gc"
     if cpu_share >= 0.5:
         return "other_threads"
-    if away_s is not None and away_s >= 0.5 * late_s:
-        return "host"
     return "scheduler"
 
 
@@ -167,7 +168,9 @@ class MissLog:
         self.by_cause = dict.fromkeys(CAUSES, 0)
         self.away_in_misses_s = 0.0  # how long a virtual CPU was away over the missed delays
         self._run_delay_at_end: float | None = None
-        self._cpus_at_end: list[tuple[float, float]] | None = None
+        # The CPU accounting at the ends of the last two steps: a miss looks over the previous
+        # step and the wait after it.
+        self._cpus: deque = deque(maxlen=2)
         self.latest: deque = deque(maxlen=keep)
         self._step_end = time.perf_counter()
         self._cpu_at_end = time.process_time()
@@ -186,14 +189,15 @@ class MissLog:
         self._step_what = what
         if self.clocks is not None:
             self._run_delay_at_end = self.clocks.run_delay_s()
-            self._cpus_at_end = self.clocks.cpu_times()
+            self._cpus.append((self._step_end, self.clocks.cpu_times()))
 
     def use_clocks(self, clocks: KernelClocks | None) -> None:
         """Measure the run-delay of the calling thread from now on (call it in the loop's thread)."""
         if self.clocks is not None:
             self.clocks.close()
         self.clocks = clocks
-        self._run_delay_at_end = self._cpus_at_end = None
+        self._run_delay_at_end = None
+        self._cpus.clear()
 
     def miss(self, late_s: float, period_s: float, worker_busy: bool) -> str:
         """A miss, detected on waking ``late_s`` after the tick fell due: attribute and count it."""
@@ -209,7 +213,9 @@ class MissLog:
         if self.clocks is not None:
             rd = self.clocks.run_delay_s()
             run_delay = None if rd is None or self._run_delay_at_end is None else max(0.0, rd - self._run_delay_at_end)
-            away, steal = _away(self.clocks.cpu_times(), self._cpus_at_end, now - self._step_end)
+            if self._cpus:
+                since, cpus = self._cpus[0]
+                away, steal = _away(self.clocks.cpu_times(), cpus, now - since)
         cause = attribute(late_s, own, gc_s, cpu_share, away)
         self.by_cause[cause] += 1
         self.away_in_misses_s += away or 0.0

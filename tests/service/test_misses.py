@@ -160,8 +160,9 @@ def test_a_thread_that_waits_for_a_core_taken_by_other_processes_is_the_schedule
 
 @pytest.mark.parametrize("late, own, gc_s, share, away, cause", [
     (0.03, 0.02, 0.0, 0.9, None, "step"),
-    (0.03, 0.01, 0.02, 0.9, 0.03, "gc"),
-    (0.03, 0.01, 0.01, 0.9, 0.03, "other_threads"),
+    (0.03, 0.02, 0.0, 0.9, 0.02, "host"),  # a long step because the machine was away
+    (0.03, 0.01, 0.02, 0.9, 0.01, "gc"),
+    (0.03, 0.01, 0.01, 0.9, 0.0, "other_threads"),
     (0.03, 0.0, 0.0, 0.2, None, "scheduler"),  # the CPU accounting unknown
     (0.03, 0.0, 0.0, 0.2, 0.01, "scheduler"),
     (0.03, 0.0, 0.0, 0.2, 0.02, "host"),
