@@ -274,6 +274,10 @@ def targets(res: dict) -> list[tuple[str, str, bool | None]]:
         out.append((f"zero deadline misses at {lr['landmarks']} landmarks over the long run ({lr['window_s'] / 60:.1f} min)",
                     f"{lr['deadline_misses']} of {lr['ticks']} ({causes(lr)}; an empty loop beside it: {null_loop(lr)})",
                     lr["deadline_misses"] == 0))
+        if "host" in (lr.get("miss_causes") or {}):  # attributed runs only
+            own = lr["deadline_misses"] - lr["miss_causes"]["host"]
+            out.append(("the same, but for the misses of the host (a virtual CPU away: nothing a program can remove)",
+                        f"{own} of {lr['ticks']}", own == 0))
     if 1000 in s:
         v = s[1000]["miss_rate"]
         out.append(("under 0.1% deadline misses at 1000", "-" if v is None else f"{100 * v:.3f}%", v is not None and v < 1e-3))
@@ -387,11 +391,12 @@ def markdown(res: dict, made: list[str], cmd: str) -> str:
                      f"{causes(r)} | {null_loop(r)} | "
                      f"{fmt(r['max_tick_ms'])} | {100 * r['cpu_share']:.1f}% | {r['rss_mb']['max']:.0f} | "
                      f"{fmt(si['median'])} / {fmt(si['p99'])} / {fmt(si['max'])} | {si['over_20ms']} of {si['count']} |")
-        L += ["", "By cause (service/misses.py): `step` the loop's own step ran past the tick, `gc` a garbage "
-              "collection, `other_threads` the process's other threads ran while the loop waited (the fusion "
-              "worker holding the GIL, or the loop's core taken), `scheduler` the process hardly ran and the guest's "
-              "CPUs went to other processes, `host` the process hardly ran and a virtual CPU was away for half the delay (the guest's CPU accounting covers less "
-              "than the wall time: the host ran something else or paused the machine; the total is given beside). "
+        L += ["", "By cause (service/misses.py): `host` a virtual CPU was away for half the delay, over the "
+              "previous step and the wait (the guest's CPU accounting covers less than the wall time: the host ran "
+              "something else or paused the machine; the total is given beside), `step` the loop's own step ran "
+              "past the tick, `gc` a garbage collection, `other_threads` the process's other threads ran while the "
+              "loop waited (the fusion worker holding the GIL, or the loop's core taken), `scheduler` the process "
+              "hardly ran and the guest's CPUs went to other processes. "
               "Runs measured before the `host` cause existed count those as "
               "`scheduler`. The empty loop "
               "(bench/null_loop.py) ticks at 100 Hz beside the service over the same window, doing nothing, and "
@@ -492,6 +497,7 @@ def main(argv=None) -> int:
     sizes = [int(v) for v in args.sizes.split(",")]
     command = " ".join(["bench/benchmarks.py", *(argv if argv is not None else sys.argv[1:])])
     res: dict = {"machine": machine(), "command": command, "realtime_priority": args.realtime_priority}
+    measured_at = revision()  # at the start: the code measured, whatever is checked out meanwhile
     if args.merge:
         old = json.loads(Path(args.merge).read_text())
         for part, keys in PARTS.items():
@@ -540,7 +546,7 @@ def main(argv=None) -> int:
     for part in PARTS:
         if part not in skip:
             res.setdefault("provenance", {})[part] = {
-                "command": command, "revision": revision(), "loadavg": [res["machine"]["loadavg_start"],
+                "command": command, "revision": measured_at, "loadavg": [res["machine"]["loadavg_start"],
                                                                         res["machine"]["loadavg_end"]]}
     notes = Path(args.notes)
     if notes.exists():
