@@ -6,8 +6,8 @@ and diagnostic variants that switch one part of its life off (filters only).
 For each run and variant: the position RMSE, the pose ANEES, the landmark outliers; with
 ``--events`` the pose NEES around each part of a feature's life (its creation from the rays,
 each frame's fusion of its later bearings, its conversion to a point), summed over the runs,
-and each feature's geometry at creation (rays, relative depth sigma, range, the rays' parallax
-at the solved point) with its NEES relative to the vehicle.
+and each feature's geometry at creation (rays, relative depth sigma, range, the parallax its
+rays span, from the true poses to the true point) with its NEES relative to the vehicle.
 
 Variants (``+``-joined; any other ``key=value`` is an initializer parameter):
   ray          unpaired = ray-feature as shipped (the base of every other variant)
