@@ -1,9 +1,11 @@
 """Where the gap to the causal optimum is: linearization, or the bearings the filter leaves out (issue 10).
 
     python bench/relinearize_probe.py SCENARIO --seed 7500 [--every 100] [--bearings fused ungated all]
+        [--window 0 70 140]
 
 One run. The default filter (constrained, FEJ) and the same filter re-solved every ``--every``
-frames (``filter.relinearize_every``) with each ``--bearings`` choice (``relinearize.BEARINGS``),
+frames (``filter.relinearize_every``) with each ``--bearings`` choice (``relinearize.BEARINGS``)
+and each ``--window`` (``filter.relinearize_window``; 0, the default: the whole past),
 against the causal optimum at its 20 s prefix ends: the ratio of position RMSEs over the run and
 over its second half, and the per-end difference (filter - causal optimum, m). With ``--every
 100`` the re-solves fall on the prefix ends (frames at 5 Hz): the ratio is then the re-solved
@@ -67,11 +69,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=7500)
     p.add_argument("--every", type=int, default=100)
     p.add_argument("--bearings", nargs="+", default=["fused", "ungated", "all"])
+    p.add_argument("--window", type=int, nargs="+", default=[0])
     args = p.parse_args()
     run = simulate(load_scenario(args.scenario), args.seed)
     ends = prefix_ends(run, 20.0)
-    variants = {"EKF": {}} | {f"re-solved, {b}": dict(relinearize_every=args.every, relinearize_bearings=b)
-                               for b in args.bearings}
+    variants = {"EKF": {}} | {f"re-solved, {b}" + (f", window {w}" if w else ""):
+                               dict(relinearize_every=args.every, relinearize_bearings=b, relinearize_window=w)
+                               for b in args.bearings for w in args.window}
     out = {name: run_filter(run, **cfg) for name, cfg in variants.items()}
     x0 = np.array(filter_config_for(run).x0)
     sols = smooth_prefixes(run.imu, run.frames, ends, **_smoother_args(run),

@@ -95,6 +95,10 @@ class FilterConfig:
     #: as the causal optimum does); 0: never, the plain EKF. A prototype: its cost grows with
     #: the run (docs/estimator.md, "Re-linearizing the past").
     relinearize_every: int = 0
+    #: Bound the re-solves (``relinearize.solve_window``): each covers only the last this many
+    #: frames (a multiple of ``relinearize_every``), with the filter's state at the window's
+    #: start (mean and covariance) as its prior, and what is older is dropped; 0: the whole past.
+    relinearize_window: int = 0
     #: The bearings a re-solve uses (``relinearize.BEARINGS``): "fused", the filter's own.
     relinearize_bearings: str = "fused"
 
@@ -123,6 +127,13 @@ class FilterConfig:
         if not (isinstance(self.relinearize_every, int) and not isinstance(self.relinearize_every, bool)
                 and self.relinearize_every >= 0):
             raise ValueError(f"relinearize_every: must be an integer >= 0, got {self.relinearize_every!r}")
+        if not (isinstance(self.relinearize_window, int) and not isinstance(self.relinearize_window, bool)
+                and self.relinearize_window >= 0):
+            raise ValueError(f"relinearize_window: must be an integer >= 0, got {self.relinearize_window!r}")
+        if self.relinearize_window and not (self.relinearize_every
+                                            and self.relinearize_window % self.relinearize_every == 0):
+            raise ValueError(f"relinearize_window: must be a multiple of relinearize_every "
+                             f"({self.relinearize_every}), got {self.relinearize_window}")
         if self.relinearize_bearings not in relinearize.BEARINGS:
             raise ValueError(f"relinearize_bearings: must be one of {', '.join(relinearize.BEARINGS)}, "
                              f"got {self.relinearize_bearings!r}")
@@ -167,7 +178,7 @@ class EkfSlam:
         self.history: relinearize.History | None = None
         if config.relinearize_every:
             check_relinearizable(isinstance(self.motion, ImuMotion), initializer)
-            self.history = relinearize.History()
+            self.history = relinearize.History(config.relinearize_window // config.relinearize_every)
 
     # --- prediction ----------------------------------------------------------------------------
     def predict(self, sample: Any, t_end: float | None = None) -> None:
@@ -188,6 +199,7 @@ class EkfSlam:
             return
         if dt > self.config.max_dt * (1.0 + 1e-9):  # bridged steps may round a hair above
             raise TimeError(f"motion interval {dt:.3f} s exceeds max_dt {self.config.max_dt} s")
+        self._anchor_window()
         st = self.state
         xv0, Pvv0, phi0 = st.x[:N_VEHICLE].copy(), st.P_vehicle.copy(), st._phi
         try:
@@ -216,6 +228,7 @@ class EkfSlam:
             raise SampleError(f"no update model for a {type(sample).__name__}")
         if self.t is None or abs(sample.t - self.t) > TIME_TOLERANCE:
             raise TimeError(f"{type(sample).__name__} at {sample.t} but the filter is at {self.t}: predict to it first")
+        self._anchor_window()
         # A model that declares it never changes the map (no landmarks, no initializer: a
         # velocity measurement at 50 Hz) spares the rollback point a copy of the initializer.
         saved = self._save(with_state=False, with_map=getattr(model, "changes_map", True))
@@ -279,31 +292,57 @@ class EkfSlam:
         if len(self.history.frames) % self.config.relinearize_every == 0:
             self.relinearize()
 
+    def _clone_times(self) -> dict:
+        return {s.clone: s.t for c in _candidates(self.initializer).values() for s in c.stored if s.clone is not None}
+
+    def _anchor(self) -> relinearize.Anchor:
+        """The state as it is: where a window of bounded re-solves may start."""
+        st = self.state
+        assert self.t is not None
+        return relinearize.Anchor(self.t, st.x.copy(), st.P, {k: st.block(k) for k in st.keys()},
+                                  dict(self.landmarks), self._clone_times())
+
+    def _anchor_window(self) -> None:
+        """Bounded re-solves start their first window at the filter's first step."""
+        h = self.history
+        if h is not None and h.window_solves and not h.anchors and self.t is not None:
+            h.advance(self._anchor())
+
     def relinearize(self) -> bool:
         """Replace the state by the batch solution of the filter's information so far
-        (``relinearize.solve``); on any failure the state is kept as it was. Returns whether it
-        was replaced."""
+        (``relinearize.solve``), or of its last window (``relinearize.solve_window``); on any
+        failure the state is kept as it was. Returns whether it was replaced."""
         if self.history is None or self.t is None:
             return False
         st = self.state
-        clone_times = {s.clone: s.t for c in _candidates(self.initializer).values() for s in c.stored
-                       if s.clone is not None}
+        clone_times = self._clone_times()
         blocks = {k: st.block(k) for k in st.keys()}
         snap = st.snapshot()
+        h = self.history
         try:
-            sol = relinearize.solve(self.history, self.t, st.x.copy(), blocks, self.landmarks, clone_times,
-                                    x0=np.array(self.config.x0), P0=np.diag(np.square(self.config.P0_sigma)),
-                                    imu_density=np.array(self.config.imu_density),
-                                    sigma_bearing=self.config.sigma_bearing,
-                                    bearings=self.config.relinearize_bearings)
+            if h.window_solves:
+                sol = relinearize.solve_window(h, self.t, st.x.copy(), blocks, self.landmarks, clone_times,
+                                               imu_density=np.array(self.config.imu_density),
+                                               sigma_bearing=self.config.sigma_bearing,
+                                               bearings=self.config.relinearize_bearings)
+            else:
+                sol = relinearize.solve(h, self.t, st.x.copy(), blocks, self.landmarks, clone_times,
+                                        x0=np.array(self.config.x0), P0=np.diag(np.square(self.config.P0_sigma)),
+                                        imu_density=np.array(self.config.imu_density),
+                                        sigma_bearing=self.config.sigma_bearing,
+                                        bearings=self.config.relinearize_bearings)
             st.load(sol.x, sol.P, blocks, sol.first, None)
             st.check_health()
         except (relinearize.RelinearizeError, *NUMERICAL_ERRORS):
             st.restore(snap)
             self.counters["relinearize_failed"] += 1
+            if h.window_solves:  # the EKF's state starts the next window: the history stays bounded
+                h.advance(self._anchor())
             return False
-        for f, x in zip(self.history.frames, sol.states):
+        for f, x in zip(h.frames, sol.states):
             f.x = x
+        if h.window_solves:
+            h.advance(relinearize.Anchor(self.t, sol.x.copy(), sol.P, blocks, dict(self.landmarks), clone_times))
         self._prior_xv = None
         self.counters["relinearized"] += 1
         return True

@@ -23,7 +23,8 @@ Pure: no I/O; driven by ``EkfSlam`` through ``History``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -62,12 +63,29 @@ class Keyframe:
     #: The vehicle here, the start of the next re-solve: the filter's estimate after the frame,
     #: then the last re-solve's.
     x: np.ndarray
+    #: When each bearing of ``obs`` entered the filter (landmark id -> frame time): this frame's,
+    #: or a later one's for a commit's or a marginalization's rays. A window keeps the bearings
+    #: before its start that entered after it.
+    entered: dict[int, float] = field(default_factory=dict)
+
+
+@dataclass
+class Anchor:
+    """The filter's state where a window starts (``relinearize_window``): the Gaussian prior of
+    the re-solves over that window, which hold everything the filter had used by then."""
+
+    t: float
+    x: np.ndarray
+    P: np.ndarray
+    blocks: dict  # key -> Block
+    landmarks: dict  # source id -> block key
+    clone_times: dict  # clone key -> the frame time it was cloned at
 
 
 class History:
     """What the filter has used since its start, to re-solve it: IMU samples and keyframes."""
 
-    def __init__(self):
+    def __init__(self, window_solves: int = 0):
         self.t0: float | None = None  # where the filter's prior holds
         self.imu: list[ImuSample] = []
         self.frames: list[Keyframe] = []
@@ -75,6 +93,37 @@ class History:
         #: Candidates the initializer marginalized into the poses (never mapped): their stored
         #: bearings are in the batch as landmarks that the reset marginalizes out again.
         self.marginalized: set[int] = set()
+        #: Bounded re-solves (``relinearize_window``): a window spans this many re-solve periods
+        #: and starts at ``anchors[0]``; what is older is dropped. 0: the whole past (``solve``).
+        self.window_solves = int(window_solves)
+        self.anchors: deque[Anchor] = deque()
+        #: Bearings from before the window's start that entered the filter after it (the rays of
+        #: a later commit or marginalization, from clones the start holds):
+        #: (landmark id, t, z, pan, sigma, entered).
+        self.early: list[tuple[int, float, float, float, float, float]] = []
+
+    @property
+    def start(self) -> float | None:
+        """Where the window starts (the anchor's time); None: no anchor yet."""
+        return self.anchors[0].t if self.anchors else None
+
+    def advance(self, anchor: Anchor) -> None:
+        """A re-solve ended (done or failed) with the filter at ``anchor``: a window starts
+        there, and the next re-solve's window at the anchor ``window_solves`` re-solves back;
+        what is older than that is dropped, so the history stays bounded."""
+        self.anchors.append(anchor)
+        while len(self.anchors) > self.window_solves:
+            self.anchors.popleft()
+        ts = self.anchors[0].t
+        moved = [(lid, f.t, z, f.pan, f.sigma, f.entered.get(lid, f.t))
+                 for f in self.frames if f.t <= ts for lid, z in f.obs.items() if f.entered.get(lid, f.t) > ts]
+        self.early = [e for e in self.early if e[5] > ts] + moved
+        self.frames = [f for f in self.frames if f.t > ts]
+        self._index = {f.t: k for k, f in enumerate(self.frames)}
+        self.imu = [s for s in self.imu if s.t > ts]  # a sample holds over the interval ending at its time
+        self.t0 = ts
+        live = {e[0] for e in self.early} | {lid for f in self.frames for lid in f.obs}
+        self.marginalized &= live
 
     def motion(self, t_start: float, sample: ImuSample) -> None:
         """A prediction from ``t_start`` with ``sample`` (which may be used over two steps, to a
@@ -92,17 +141,27 @@ class History:
         (``t``, ``z``) its initializer entered it from (this frame's or earlier ones'); ``seen``,
         every bearing of the frame; ``rejected``, the mapped landmarks' bearings it gated out;
         ``marginalized``, per candidate marginalized by this frame, its stored sightings."""
+        t = float(t)
+        start = self.start
+        if self.window_solves and start is None:
+            raise RelinearizeError("a frame before the window's first anchor")
+        if start is not None and t <= start:
+            raise RelinearizeError(f"a frame at {t} s, not after the window's start {start} s")
         k = len(self.frames)
-        self.frames.append(Keyframe(float(t), float(pan), float(sigma), dict(used), dict(seen), dict(rejected),
-                                    x_after.copy()))
-        self._index[float(t)] = k
+        self.frames.append(Keyframe(t, float(pan), float(sigma), dict(used), dict(seen), dict(rejected),
+                                    x_after.copy(), dict.fromkeys(used, t)))
+        self._index[t] = k
         self.marginalized.update(marginalized)
         for lid, sightings in (*committed.items(), *marginalized.items()):
             for s in sightings:
+                if start is not None and s.t <= start:  # before the window: against the anchor's clone
+                    self.early.append((lid, float(s.t), float(s.z), float(s.pan), float(s.sigma), t))
+                    continue
                 i = self._index.get(float(s.t))
                 if i is None:
                     raise RelinearizeError(f"landmark {lid}: a sighting at {s.t} s is not at a frame")
                 self.frames[i].obs[lid] = float(s.z)
+                self.frames[i].entered[lid] = t
 
     def keyframe_at(self, t: float) -> int:
         try:
@@ -147,8 +206,6 @@ def solve(history: History, t: float, x: np.ndarray, blocks: dict, landmarks: di
         raise ValueError(f"bearings: must be one of {', '.join(BEARINGS)}, got {bearings!r}")
     # Imported here: the smoother brings scipy.stats (30 MB resident), which a service that
     # never re-solves must not pay for (tests/estimator/test_marginalize.py).
-    from scipy.sparse.linalg import splu
-
     from . import smoother
 
     if not history.frames or history.t0 is None:
@@ -196,17 +253,33 @@ def solve(history: History, t: float, x: np.ndarray, blocks: dict, landmarks: di
         else:
             k = history.keyframe_at(clone_times[key]) + 1  # state 0 is t0
             where[b.offset : b.offset + 3] = 5 * k + np.array(POSE)
-    x_new = sol.x[where].copy()
+    x_new, P, first = _filter_state(problem.evaluate, sol.x, problem.n, where, x, blocks, set(key_of))
+    if not math.isfinite(sol.cost):
+        raise RelinearizeError("the re-solve's cost is not finite")
+    return Solution(x_new, P, first, X[1 : len(history.frames) + 1].copy(), sol.x, sol.cost, sol.initial_cost,
+                    sol.iterations, problem.m - problem.n)
+
+
+def _filter_state(evaluate, u: np.ndarray, n_unknowns: int, where: np.ndarray, x: np.ndarray, blocks: dict,
+                  landmark_keys: set):
+    """The filter's state from a batch solution ``u``: the mean (``where``: the unknown of each
+    filter index), the marginal of the inverse Hessian over those unknowns, the first estimates."""
+    from scipy.sparse.linalg import splu
+
+    from . import smoother
+
+    n = len(x)
+    x_new = u[where].copy()
     # Headings as the filter had them, moved by the (wrapped) correction: the filter's angles
     # are continuous, the batch's are not.
     psi = np.zeros(n, dtype=bool)
     psi[0] = True
     for key, b in blocks.items():
-        if key not in key_of:
+        if key not in landmark_keys:
             psi[b.offset] = True
     x_new[psi] = x[psi] + wrap(x_new[psi] - x[psi])
 
-    _, J = problem.evaluate(sol.x, True)
+    _, J = evaluate(u, True)
     H = (J.T @ J).tocsc()
     try:
         lu = splu(H, **smoother._SPD_LU)
@@ -215,12 +288,224 @@ def solve(history: History, t: float, x: np.ndarray, blocks: dict, landmarks: di
     P: np.ndarray = np.empty((n, n))
     for c0 in range(0, n, COLUMN_CHUNK):
         cols = where[c0 : c0 + COLUMN_CHUNK]
-        E = np.zeros((problem.n, len(cols)))
+        E = np.zeros((n_unknowns, len(cols)))
         E[cols, np.arange(len(cols))] = 1.0
         P[:, c0 : c0 + len(cols)] = lu.solve(E)[where]
     P = 0.5 * (P + P.T)
-    first = {key: x_new[b.offset : b.offset + b.size].copy() for key, b in blocks.items()}
-    dof = problem.m - problem.n
-    if not (math.isfinite(sol.cost) and np.all(np.isfinite(P))):
+    if not np.all(np.isfinite(P)):
         raise RelinearizeError("the re-solve's covariance is not finite")
-    return Solution(x_new, P, first, X[1 : len(history.frames) + 1].copy(), sol.x, sol.cost, sol.initial_cost, sol.iterations, dof)
+    first = {key: x_new[b.offset : b.offset + b.size].copy() for key, b in blocks.items()}
+    return x_new, P, first
+
+
+# --- the bounded re-solve (``relinearize_window``) ----------------------------------------------
+
+
+class WindowProblem:
+    """The re-solve of a window: the anchor's Gaussian (the filter's mean and covariance at the
+    window's start, over its vehicle, landmarks and clones) as a prior, and the window's
+    factors: IMU between the frames, their bearings, and the early bearings (before the start,
+    entered after it) seen from the anchor's clones.
+
+    Unknowns: the smoother's (``chain``: the ``K+1`` states, state 0 the vehicle at the start,
+    then the landmarks), then the anchor's poses ``[psi, x, y]``, one per clone time before the
+    start. Residual rows: the prior, the chain's IMU and bearings, the early bearings."""
+
+    def __init__(self, chain, n_poses: int, prior_cols, prior_mean, prior_psi, W_prior, early_pose, early_lm,
+                 early_z, early_pan, early_w):
+        import scipy.sparse as sp
+
+        self.chain = chain
+        self.n = chain.n + 3 * n_poses
+        self.n_poses = n_poses
+        self._prior_cols, self._prior_mean, self._prior_psi = prior_cols, prior_mean, prior_psi
+        self._W = W_prior
+        self._e_pose, self._e_lm = early_pose, early_lm  # (m, 3) and (m, 2) unknown indices
+        self._e_z, self._e_pan, self._e_w = early_z, early_pan, early_w
+        n_p = len(prior_cols)
+        self._J_prior = sp.csr_matrix((W_prior.ravel(), (np.repeat(np.arange(n_p), n_p), np.tile(prior_cols, n_p))),
+                                      shape=(n_p, self.n))
+        ne = len(early_z)
+        self._e_rows = np.repeat(np.arange(ne), 5)
+        self._e_cols = np.column_stack([early_pose, early_lm]).ravel()
+        self.m = n_p + (chain.m - 5) + ne
+
+    def split(self, u: np.ndarray):
+        """``u`` as ``(states (K+1, 5), landmarks (N, 2), poses (C, 3))`` views."""
+        X, L = self.chain.split(u[: self.chain.n])
+        return X, L, u[self.chain.n :].reshape(-1, 3)
+
+    def evaluate(self, u: np.ndarray, jacobian: bool = False):
+        import scipy.sparse as sp
+
+        from . import smoother
+
+        e = u[self._prior_cols] - self._prior_mean
+        e[self._prior_psi] = wrap(e[self._prior_psi])
+        r_p = self._W @ e
+        # The chain's own prior rows (its first 5) are zero: the anchor's prior replaces them.
+        chain = self.chain.evaluate(u[: self.chain.n], jacobian)
+        r_c = (chain[0] if jacobian else chain)[5:]
+        pose = u[self._e_pose]
+        r_e, e_vals = smoother.bearing_residuals(pose[:, 0], pose[:, 1], pose[:, 2], u[self._e_lm], self._e_z,
+                                                 self._e_pan, self._e_w, jacobian)
+        r = np.concatenate([r_p, r_c, r_e])
+        if not jacobian:
+            return r
+        Jc = chain[1][5:].tocoo()
+        J = sp.vstack([self._J_prior,
+                       sp.coo_matrix((Jc.data, (Jc.row, Jc.col)), shape=(Jc.shape[0], self.n)),
+                       sp.coo_matrix((e_vals, (self._e_rows, self._e_cols)), shape=(len(r_e), self.n))],
+                      format="csr")
+        return r, J
+
+
+def solve_window(history: History, t: float, x: np.ndarray, blocks: dict, landmarks: dict, clone_times: dict, *,
+                 imu_density, sigma_bearing, bearings: str = "fused",
+                 max_iterations: int = MAX_ITERATIONS) -> Solution:
+    """The bounded re-solve: the optimum of ``WindowProblem`` over the window that starts at
+    ``history.anchors[0]``, and the filter state built from it (as ``solve``; the arguments are
+    its, the prior is the anchor's). With the anchor at the filter's start (its prior, nothing
+    mapped) this is ``solve``'s problem."""
+    if bearings not in BEARINGS:
+        raise ValueError(f"bearings: must be one of {', '.join(BEARINGS)}, got {bearings!r}")
+    from scipy.linalg import solve_triangular
+
+    from . import smoother
+
+    if not history.anchors:
+        raise RelinearizeError("no window start yet")
+    a = history.anchors[0]
+    key_of = {key: lid for lid, key in landmarks.items()}
+    for key in blocks:
+        if key not in key_of and key not in clone_times:
+            raise RelinearizeError(f"block {key!r} is neither a mapped landmark nor a held clone")
+    last = history.frames[-1].t if history.frames else a.t
+    if t < last:
+        raise RelinearizeError(f"the filter at {t} s is before its last frame")
+
+    # The anchor's poses: one per clone time before the start (the initializer clones a pose
+    # once per stored sighting, so clones of one frame are copies, and a copy would make the
+    # prior singular); a clone of the start's own frame is the vehicle there, state 0.
+    pose_of: dict[float, int] = {}
+    pose_key: list = []
+    for key, tc in sorted(a.clone_times.items(), key=lambda kv: kv[1]):
+        if tc < a.t and tc not in pose_of:
+            pose_of[tc] = len(pose_key)
+            pose_key.append(key)
+
+    mapped = set(landmarks)
+    used = mapped | history.marginalized | set(a.landmarks)
+    frames = [BearingFrame(f.t, f.pan, tuple((lid, z) for lid, z in _bearings(f, bearings).items() if lid in used),
+                           f.sigma)
+              for f in history.frames]
+    starts = [a.x[:N_VEHICLE]] + [f.x for f in history.frames]
+    if t > last:  # predicted past the last frame: the vehicle at t, seeing nothing
+        frames.append(BearingFrame(t, 0.0, ()))
+        starts.append(x[:N_VEHICLE])
+    K = len(frames)
+    states = np.vstack(starts)
+    if K:
+        Pv = a.P[:N_VEHICLE, :N_VEHICLE]
+        data = smoother._prepare(history.imu, frames, t0=a.t, x0=a.x[:N_VEHICLE], P0=0.5 * (Pv + Pv.T),
+                                 imu_density=imu_density, sigma_bearing=sigma_bearing)
+        deltas, Ts, W_imu = data.deltas, data.Ts, data.W_imu
+        s_key, s_lid, s_z, s_pan, s_w = data.s_key, data.s_lid, data.s_z, data.s_pan, data.s_w
+    else:
+        deltas, Ts, W_imu = np.zeros((0, 5)), np.zeros(0), np.zeros((0, 5, 5))
+        s_key, s_lid = np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+        s_z = s_pan = s_w = np.zeros(0)
+    early = [e for e in history.early if e[0] in used]
+    for lid, te, *_ in early:
+        if te < a.t and te not in pose_of:
+            raise RelinearizeError(f"landmark {lid}: a sighting at {te} s before the window has no clone at its start")
+
+    # Landmarks: the anchor's (in the prior), the mapped ones, and the marginalized candidates
+    # with rays here (placed from them; one that cannot be is left out, as the smoother does).
+    def pose_start(te):
+        return states[0][list(POSE)] if te >= a.t else a.x[a.blocks[pose_key[pose_of[te]]].offset :][:3]
+
+    initial: dict[int, np.ndarray] = {}
+    for lid, key in a.landmarks.items():
+        initial[lid] = a.x[a.blocks[key].offset : a.blocks[key].offset + 2]
+    for lid, key in landmarks.items():
+        initial[lid] = x[blocks[key].offset : blocks[key].offset + 2]
+    rays: dict[int, list] = {}
+    for k, lid, z, pan in zip(s_key.tolist(), s_lid.tolist(), s_z, s_pan):
+        if lid not in initial:
+            rays.setdefault(lid, []).append((states[k][list(POSE)], pan + z))
+    for lid, te, z, pan, *_ in early:
+        if lid not in initial:
+            rays.setdefault(lid, []).append((pose_start(te), pan + z))
+    for lid, rs in rays.items():
+        if len(rs) < 2:
+            continue
+        poses = np.array([p for p, _ in rs])
+        point, _ = smoother.triangulate(poses[:, 1:], wrap(poses[:, 0] + np.array([d for _, d in rs])))
+        if point is not None:
+            initial[lid] = point
+    ids = sorted(initial)
+    lm_pos = {lid: n for n, lid in enumerate(ids)}
+    keep = np.isin(s_lid, ids)
+    chain = smoother.SmootherProblem(
+        times=np.concatenate([[a.t], [f.t for f in frames]]), x0=np.zeros(5), W0=np.zeros((5, 5)), deltas=deltas,
+        Ts=Ts, W_imu=W_imu, b_key=s_key[keep], b_lm=np.searchsorted(np.array(ids, dtype=int), s_lid[keep]),
+        b_z=s_z[keep], b_pan=s_pan[keep], b_w=s_w[keep], landmark_ids=ids)
+    lm0 = 5 * (K + 1)
+    p0 = chain.n
+
+    def pose_cols(te):
+        return np.array(POSE) if te >= a.t else p0 + 3 * pose_of[te] + np.arange(3)
+
+    early = [e for e in early if e[0] in lm_pos]
+    e_pose = np.array([pose_cols(te) for _, te, *_ in early], dtype=np.intp).reshape(-1, 3)
+    e_lm = np.array([lm0 + 2 * lm_pos[lid] + np.arange(2) for lid, *_ in early], dtype=np.intp).reshape(-1, 2)
+    e_z = np.array([e[2] for e in early], dtype=float)
+    e_pan = np.array([e[3] for e in early], dtype=float)
+    e_w = np.array([1.0 / e[4] for e in early], dtype=float)
+
+    # The prior: the anchor's mean and covariance over its vehicle, landmarks and poses.
+    cols, idx, psi = [np.arange(N_VEHICLE)], [np.arange(N_VEHICLE)], [True] + [False] * (N_VEHICLE - 1)
+    for lid, key in a.landmarks.items():
+        cols.append(lm0 + 2 * lm_pos[lid] + np.arange(2))
+        idx.append(a.blocks[key].offset + np.arange(2))
+        psi += [False, False]
+    for c, key in enumerate(pose_key):
+        cols.append(p0 + 3 * c + np.arange(3))
+        idx.append(a.blocks[key].offset + np.arange(3))
+        psi += [True, False, False]
+    cols, idx = np.concatenate(cols), np.concatenate(idx)
+    Pp = a.P[np.ix_(idx, idx)]
+    try:
+        W_prior = solve_triangular(np.linalg.cholesky(0.5 * (Pp + Pp.T)), np.eye(len(idx)), lower=True)
+    except np.linalg.LinAlgError:
+        raise RelinearizeError("the anchor's covariance is not positive definite") from None
+    problem = WindowProblem(chain, len(pose_key), cols, a.x[idx].copy(), np.array(psi), W_prior, e_pose, e_lm,
+                            e_z, e_pan, e_w)
+
+    lost = sorted(mapped - set(ids))
+    if lost:
+        raise RelinearizeError(f"landmarks {lost[:5]} cannot be re-solved: no bearing of them was fused")
+    u0 = np.concatenate([states.ravel(), np.array([initial[i] for i in ids]).reshape(-1),
+                         np.array([a.x[a.blocks[k].offset : a.blocks[k].offset + 3] for k in pose_key]).reshape(-1)])
+    sol = smoother.levenberg_marquardt(problem.evaluate, u0, max_iterations=max_iterations, ftol=smoother.PREFIX_FTOL)
+    if not (np.all(np.isfinite(sol.x)) and math.isfinite(sol.cost)):
+        raise RelinearizeError("the re-solve is not finite")
+
+    where = np.empty(len(x), dtype=np.intp)
+    where[:N_VEHICLE] = 5 * K + np.arange(N_VEHICLE)
+    for key, b in blocks.items():
+        if key in key_of:
+            where[b.offset : b.offset + 2] = lm0 + 2 * lm_pos[key_of[key]] + np.arange(2)
+        else:
+            tc = clone_times[key]
+            if tc > a.t:
+                where[b.offset : b.offset + 3] = 5 * (history.keyframe_at(tc) + 1) + np.array(POSE)
+            elif tc == a.t or tc in pose_of:
+                where[b.offset : b.offset + 3] = pose_cols(tc)
+            else:
+                raise RelinearizeError(f"clone {key!r} at {tc} s: not held at the window's start")
+    x_new, P, first = _filter_state(problem.evaluate, sol.x, problem.n, where, x, blocks, set(key_of))
+    X, _, _ = problem.split(sol.x)
+    return Solution(x_new, P, first, X[1 : len(history.frames) + 1].copy(), sol.x, sol.cost, sol.initial_cost,
+                    sol.iterations, problem.m - problem.n)

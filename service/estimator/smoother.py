@@ -299,16 +299,10 @@ class SmootherProblem:
         qp = _rot_t(c, s, Xj[:, 3:5] - Xi[:, 3:5] - Xi[:, 1:3] * T[:, None])
         e = np.column_stack([wrap(Xj[:, 0] - Xi[:, 0] - D[:, 0]), qv - D[:, 1:3], qp - D[:, 3:5]])
         r_imu = np.einsum("kab,kb->ka", self._W, e).ravel()
-        # Bearings, vectorized (bearing.predict per row, the same formulas).
         Xk, lms = X[self._b_key], L[self._b_lm]
-        dx, dy = lms[:, 0] - Xk[:, vehicle.X], lms[:, 1] - Xk[:, vehicle.Y]
-        h = wrap(np.arctan2(dy, dx) - Xk[:, vehicle.PSI] - self._b_pan)
-        r_b = self._b_w * wrap(self._b_z - h)
-        q = dx * dx + dy * dy
-        degenerate = q < 1e-18  # a landmark on a camera: its bearing is undefined there
+        r_b, b_vals = bearing_residuals(Xk[:, vehicle.PSI], Xk[:, vehicle.X], Xk[:, vehicle.Y], lms,
+                                        self._b_z, self._b_pan, self._b_w, jacobian)
         if not jacobian:
-            # Such a point is no solution: the optimizer rejects a step that lands on one.
-            r_b[degenerate] = math.inf
             return np.concatenate([r_prior, r_imu, r_b])
         r = np.concatenate([r_prior, r_imu, r_b])
         K = len(T)
@@ -323,14 +317,30 @@ class SmootherProblem:
         R_xi[:, 3:5, 1:3] = -Rt * T[:, None, None]
         R_xi[:, 3:5, 3:5], R_xj[:, 3:5, 3:5] = -Rt, Rt
         imu_vals = np.concatenate([self._W @ R_xi, self._W @ R_xj], axis=2).ravel()
-        # r = w wrap(z - h): dr = -w dh, with dh/d[psi, x, y, xl, yl] = [-1, dy/q, -dx/q, -dy/q, dx/q].
-        if np.any(degenerate):
-            raise ValueError("bearing undefined: a landmark coincides with a camera")
-        B = np.column_stack([-np.ones_like(q), dy / q, -dx / q, -dy / q, dx / q])
-        b_vals = -(self._b_w[:, None] * B).ravel()
         vals = np.concatenate([self._W0.ravel(), imu_vals, b_vals])
         J = sp.csr_matrix((vals, (self._rows, self._cols)), shape=(self.m, self.n))
         return r, J
+
+
+def bearing_residuals(psi, px, py, lms, z, pan, w, jacobian: bool):
+    """Whitened bearing residuals ``w wrap(z - h)`` of landmarks ``lms`` (m, 2) seen from poses
+    ``(psi, px, py)`` (m each), vectorized (``bearing.predict`` per row, the same formulas), and
+    with ``jacobian`` their derivatives by ``[psi, x, y, xl, yl]``, flattened row by row (else None).
+    A landmark on a camera has no bearing: its residual is infinite (no solution lands there),
+    and its Jacobian an error."""
+    dx, dy = lms[:, 0] - px, lms[:, 1] - py
+    h = wrap(np.arctan2(dy, dx) - psi - pan)
+    r = w * wrap(z - h)
+    q = dx * dx + dy * dy
+    degenerate = q < 1e-18
+    if not jacobian:
+        r[degenerate] = math.inf
+        return r, None
+    # r = w wrap(z - h): dr = -w dh, with dh/d[psi, x, y, xl, yl] = [-1, dy/q, -dx/q, -dy/q, dx/q].
+    if np.any(degenerate):
+        raise ValueError("bearing undefined: a landmark coincides with a camera")
+    B = np.column_stack([-np.ones_like(q), dy / q, -dx / q, -dy / q, dx / q])
+    return r, -(w[:, None] * B).ravel()
 
 
 def _as_array(name, value, shape):
