@@ -122,6 +122,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "iterations": (_F.iterations, "", "re-linearizations of a frame's bearing mean when its EKF step is far from linear (0: the plain EKF step)"),
         "iteration_threshold": (_F.iteration_threshold, "sigma", "iterate a frame when re-linearizing moves a predicted bearing by more than this"),
         "relinearize_every": (_F.relinearize_every, "frames", "re-solve everything the filter has used as a batch this often and reset the state from it (0: off; a prototype: memory and cost grow with the run, docs/estimator.md)"),
+        "relinearize_window": (_F.relinearize_window, "frames", "bound the re-solves to the last this many frames (a multiple of relinearize_every), the filter's state at the window's start as their prior (0: the whole past)"),
         "relinearize_bearings": (_F.relinearize_bearings, "", "the bearings a re-solve uses: fused (the filter's own); ungated or all are diagnostics"),
         "motion": ("imu", "", "the propagation input: a registered motion source (imu, or odometry for a wheeled robot without an IMU; service/sensors.py)"),
         "sigma_range": (range_update.SIGMA_RANGE, "m", "noise of a range beside a bearing ([id, bearing, range] in a frame)"),
@@ -364,6 +365,7 @@ class ServiceConfig:
                 iterations=f["iterations"],
                 iteration_threshold=f["iteration_threshold"],
                 relinearize_every=f["relinearize_every"],
+                relinearize_window=f["relinearize_window"],
                 relinearize_bearings=f["relinearize_bearings"],
             )
             fc.validate()
