@@ -253,17 +253,18 @@ def solve(history: History, t: float, x: np.ndarray, blocks: dict, landmarks: di
         else:
             k = history.keyframe_at(clone_times[key]) + 1  # state 0 is t0
             where[b.offset : b.offset + 3] = 5 * k + np.array(POSE)
-    x_new, P, first = _filter_state(problem.evaluate, sol.x, problem.n, where, x, blocks, set(key_of))
+    x_new, P, first = _filter_state(problem.evaluate, None, sol.x, problem.n, where, x, blocks, set(key_of))
     if not math.isfinite(sol.cost):
         raise RelinearizeError("the re-solve's cost is not finite")
     return Solution(x_new, P, first, X[1 : len(history.frames) + 1].copy(), sol.x, sol.cost, sol.initial_cost,
                     sol.iterations, problem.m - problem.n)
 
 
-def _filter_state(evaluate, u: np.ndarray, n_unknowns: int, where: np.ndarray, x: np.ndarray, blocks: dict,
+def _filter_state(evaluate, normal, u: np.ndarray, n_unknowns: int, where: np.ndarray, x: np.ndarray, blocks: dict,
                   landmark_keys: set):
     """The filter's state from a batch solution ``u``: the mean (``where``: the unknown of each
-    filter index), the marginal of the inverse Hessian over those unknowns, the first estimates."""
+    filter index), the marginal of the inverse Hessian over those unknowns, the first estimates.
+    ``normal``: as ``smoother.levenberg_marquardt``'s."""
     from scipy.sparse.linalg import splu
 
     from . import smoother
@@ -280,7 +281,7 @@ def _filter_state(evaluate, u: np.ndarray, n_unknowns: int, where: np.ndarray, x
     x_new[psi] = x[psi] + wrap(x_new[psi] - x[psi])
 
     _, J = evaluate(u, True)
-    H = (J.T @ J).tocsc()
+    H = (J.T @ J).tocsc() if normal is None else normal(J)
     try:
         lu = splu(H, **smoother._SPD_LU)
     except RuntimeError as e:
@@ -322,13 +323,22 @@ class WindowProblem:
         self._W = W_prior
         self._e_pose, self._e_lm = early_pose, early_lm  # (m, 3) and (m, 2) unknown indices
         self._e_z, self._e_pan, self._e_w = early_z, early_pan, early_w
-        n_p = len(prior_cols)
-        self._J_prior = sp.csr_matrix((W_prior.ravel(), (np.repeat(np.arange(n_p), n_p), np.tile(prior_cols, n_p))),
-                                      shape=(n_p, self.n))
+        n_p = self._n_prior = len(prior_cols)
+        rows, cols = np.repeat(np.arange(n_p), n_p), np.tile(prior_cols, n_p)
+        self._J_prior = sp.csr_matrix((W_prior.ravel(), (rows, cols)), shape=(n_p, self.n))
+        # Its share of J^T J, the anchor's information: dense and constant, so formed once (as a
+        # sparse product it is most of a re-solve's time at a few hundred landmarks).
+        self._H_prior = sp.csc_matrix(((W_prior.T @ W_prior).ravel(), (prior_cols[rows], cols)),
+                                      shape=(self.n, self.n))
         ne = len(early_z)
         self._e_rows = np.repeat(np.arange(ne), 5)
         self._e_cols = np.column_stack([early_pose, early_lm]).ravel()
         self.m = n_p + (chain.m - 5) + ne
+
+    def normal(self, J):
+        """``J^T J`` of ``evaluate``'s Jacobian: the prior's part formed once, the rest's here."""
+        rest = J[self._n_prior :]
+        return (self._H_prior + (rest.T @ rest)).tocsc()
 
     def split(self, u: np.ndarray):
         """``u`` as ``(states (K+1, 5), landmarks (N, 2), poses (C, 3))`` views."""
@@ -352,10 +362,11 @@ class WindowProblem:
         r = np.concatenate([r_p, r_c, r_e])
         if not jacobian:
             return r
-        Jc = chain[1][5:].tocoo()
-        J = sp.vstack([self._J_prior,
-                       sp.coo_matrix((Jc.data, (Jc.row, Jc.col)), shape=(Jc.shape[0], self.n)),
-                       sp.coo_matrix((e_vals, (self._e_rows, self._e_cols)), shape=(len(r_e), self.n))],
+        Jc = chain[1][5:]
+        Jc.resize((Jc.shape[0], self.n))  # the poses' columns, none in the chain's rows
+        # All CSR: stacked without a re-sort of the prior's dense rows.
+        J = sp.vstack([self._J_prior, Jc,
+                       sp.csr_matrix((e_vals, (self._e_rows, self._e_cols)), shape=(len(r_e), self.n))],
                       format="csr")
         return r, J
 
@@ -488,7 +499,8 @@ def solve_window(history: History, t: float, x: np.ndarray, blocks: dict, landma
         raise RelinearizeError(f"landmarks {lost[:5]} cannot be re-solved: no bearing of them was fused")
     u0 = np.concatenate([states.ravel(), np.array([initial[i] for i in ids]).reshape(-1),
                          np.array([a.x[a.blocks[k].offset : a.blocks[k].offset + 3] for k in pose_key]).reshape(-1)])
-    sol = smoother.levenberg_marquardt(problem.evaluate, u0, max_iterations=max_iterations, ftol=smoother.PREFIX_FTOL)
+    sol = smoother.levenberg_marquardt(problem.evaluate, u0, max_iterations=max_iterations, ftol=smoother.PREFIX_FTOL,
+                                       normal=problem.normal)
     if not (np.all(np.isfinite(sol.x)) and math.isfinite(sol.cost)):
         raise RelinearizeError("the re-solve is not finite")
 
@@ -505,7 +517,7 @@ def solve_window(history: History, t: float, x: np.ndarray, blocks: dict, landma
                 where[b.offset : b.offset + 3] = pose_cols(tc)
             else:
                 raise RelinearizeError(f"clone {key!r} at {tc} s: not held at the window's start")
-    x_new, P, first = _filter_state(problem.evaluate, sol.x, problem.n, where, x, blocks, set(key_of))
+    x_new, P, first = _filter_state(problem.evaluate, problem.normal, sol.x, problem.n, where, x, blocks, set(key_of))
     X, _, _ = problem.split(sol.x)
     return Solution(x_new, P, first, X[1 : len(history.frames) + 1].copy(), sol.x, sol.cost, sol.initial_cost,
                     sol.iterations, problem.m - problem.n)

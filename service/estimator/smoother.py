@@ -74,8 +74,11 @@ def levenberg_marquardt(
     max_iterations: int = 30,
     ftol: float = 1e-9,
     xtol: float = 1e-10,
+    normal: Callable | None = None,
 ) -> LmResult:
     """Minimize ``|r(x)|^2``; ``evaluate(x, True) -> (r, J)`` with ``J`` sparse, ``(x, False) -> r``.
+    ``normal(J)``: ``J^T J`` (sparse, CSC) where the problem knows it cheaper than the product
+    (a dense, constant prior block).
 
     Stops when an accepted step lowers the cost by less than ``ftol`` relative, when the step is
     below ``xtol`` relative to ``x``, or when no step lowers the cost at all (a minimum to
@@ -87,7 +90,7 @@ def levenberg_marquardt(
     cost = initial = float(r @ r)
     lam, nu = 1e-6, 2.0  # start as Gauss-Newton; damp only when a step fails
     for it in range(1, max_iterations + 1):
-        H = (J.T @ J).tocsc()
+        H = (J.T @ J).tocsc() if normal is None else normal(J)
         g = J.T @ r
         scale = np.maximum(H.diagonal(), 1e-12 * max(H.diagonal().max(), 1.0))
         while True:
