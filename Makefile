@@ -33,7 +33,7 @@ demo: $(STAMP)
 # cached by job and code digest in out/eval-cache, so an interrupted run resumes.
 RESULTS_SCENARIOS := corridor,webmap_fast,webmap_slow,webmap_slow_sweep,webmap_range60,webmap_forward,densemap_range15,densemap,webmap,webmap_track
 results: $(STAMP)
-	$(BIN)/bslam eval --runs 30 --scenarios $(RESULTS_SCENARIOS) --initializers constrained,inverse-depth \
+	$(BIN)/bslam eval --runs 30 --scenarios $(RESULTS_SCENARIOS) --initializers constrained,constrained+unpaired=marginalize,inverse-depth \
 	  --jacobians fej --causal-spacing 20 --jobs 2 --cache out/eval-cache --out docs
 
 # Everything: every shipped scenario (the sensor ones too), all eight filter variants, the causal

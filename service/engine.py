@@ -285,7 +285,8 @@ class Engine:
             self.check_health()
         # Behind a worker, the health found when the loop was last in (every tick): a job that
         # breaks the state rolls back, and the check reads the whole covariance.
-        return status(word, self.fusion.latest_imu_t is not None, self._healthy, bool(self.filt.landmarks))
+        return status(word, self.fusion.latest_imu_t is not None, self._healthy,
+                      bool(self.filt.landmarks) or self.filt.initializer.feature_count() > 0)
 
     def check_health(self) -> None:
         """O(n): the filter state's soundness, for the status (while in, behind a worker)."""
@@ -304,7 +305,13 @@ class Engine:
 
     def map_message(self) -> dict:
         self.map_seq += 1
-        return protocol.map_message(self.filt.t, self.map_seq, self.filt.landmark_estimates(), self.filt.pending())
+        landmarks, pending = self.filt.landmark_estimates(), []
+        for p in self.filt.pending():
+            if p.final and p.point is not None and p.cov is not None:
+                landmarks[p.source_id] = (p.point, p.cov)  # a landmark held in inverse-depth form
+            else:
+                pending.append(p)
+        return protocol.map_message(self.filt.t, self.map_seq, landmarks, pending)
 
     def take_results(self) -> list:
         """Fused frames since the last call (for the per-measurement status records)."""
@@ -344,6 +351,7 @@ class Engine:
             },
             "landmarks": len(self.filt.landmarks),
             "candidates": self.filt.initializer.candidate_count(),
+            "features": self.filt.initializer.feature_count(),
             "state_dim": self.filt.state.n,
             "filter": dict(self.filt.counters),
             "initializer": dict(self.filt.initializer.counters),

@@ -15,8 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="constrained, parallax-threshold, first-pair, inverse-depth")
     m.add_argument("--early", choices=("none", "inverse-depth"), default="none",
                    help="a delayed initializer's early features (initializer.early, docs/method.md#inverse-depth-features)")
-    m.add_argument("--unpaired", choices=("marginalize", "drop", "inverse-depth", "ray-feature"), default="marginalize",  # DelayedParams.unpaired
-                   help="a delayed initializer's candidates decided without a pair: marginalized (their rays constrain the poses), dropped, or kept as features (initializer.unpaired)")
+    m.add_argument("--unpaired", choices=("marginalize", "drop", "inverse-depth", "ray-feature"), default=None,
+                   help="a delayed initializer's candidates decided without a pair: marginalized (their rays constrain the poses), dropped, or kept as features (initializer.unpaired; default: its default, ray-feature)")
     m.add_argument("--with-range", action="store_true", help="fuse the ranges too (the yardstick)")
     m.add_argument("--duration", type=float, help="use only this many seconds from the start")
     m.add_argument("--range-for", type=float, metavar="S",
@@ -41,7 +41,8 @@ def main(args) -> int:
         print(f"rejected: {msg}", file=sys.stderr)
     if ds.survey_note:
         print(f"note: {ds.survey_note}", file=sys.stderr)
-    rc = mrclam.RunConfig(initializer=args.initializer, early=args.early, unpaired=args.unpaired, with_range=args.with_range,
+    unpaired = {} if args.unpaired is None else {"unpaired": args.unpaired}
+    rc = mrclam.RunConfig(initializer=args.initializer, early=args.early, **unpaired, with_range=args.with_range,
                           duration=args.duration, jacobians=args.jacobians, range_for=args.range_for)
     if args.odometry_scale:
         rc.odometry_scale = tuple(args.odometry_scale)

@@ -65,11 +65,16 @@ def test_environment_sets_an_initializer_key():
     assert math.isclose(cfg.make_initializer().params.r_max, 40.0)
 
 
-@pytest.mark.parametrize("over", [{"filter": {"relinearize_every": "70", "motion": "odometry"}},
+MARGINALIZE = {"initializer": {"unpaired": "marginalize"}}
+
+
+@pytest.mark.parametrize("over", [{"filter": {"relinearize_every": "70", "motion": "odometry"}, **MARGINALIZE},
                                   {"filter": {"relinearize_every": "70"}, "initializer": {"name": "inverse-depth"}},
-                                  {"filter": {"relinearize_every": "70"}, "initializer": {"unpaired": "inverse-depth"}}])
+                                  {"filter": {"relinearize_every": "70"}, "initializer": {"unpaired": "inverse-depth"}},
+                                  {"filter": {"relinearize_every": "70"}}])  # the default keeps ray features
 def test_a_re_solve_the_filter_cannot_do_is_refused_at_load_naming_the_key(over):
-    config.load(env={}, overrides={"filter": {"relinearize_every": "70"}})  # the IMU and constrained: fine
+    # The IMU and constrained, marginalizing what it does not pair: fine.
+    config.load(env={}, overrides={"filter": {"relinearize_every": "70"}, **MARGINALIZE})
     with pytest.raises(config.ConfigError, match="filter.relinearize_every"):
         config.load(env={}, overrides=over)
 
@@ -79,5 +84,5 @@ def test_a_service_with_re_solves_builds_its_engine():
     # initializer decide whether re-solving can run.
     from service.engine import Engine
 
-    engine = Engine(config.load(env={}, overrides={"filter": {"relinearize_every": "70"}}))
+    engine = Engine(config.load(env={}, overrides={"filter": {"relinearize_every": "70"}, **MARGINALIZE}))
     assert engine.filt.history is not None

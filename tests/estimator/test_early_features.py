@@ -51,11 +51,12 @@ def assert_whole(filt, early=True):
 def test_the_key_reaches_the_initializer_and_a_bad_value_names_it():
     ini = config.load(env={}, overrides={"initializer": {"early": "inverse-depth", "rho0": "0.2"}}).make_initializer()
     assert ini.params.early == "inverse-depth" and ini.feature_params.rho0 == 0.2
-    assert config.load(env={}).make_initializer().feature_params is None  # the default: none
+    # The default keeps the unpaired candidates as ray features; marginalizing them, none.
+    assert config.load(env={}, overrides={"initializer": {"unpaired": "marginalize"}}).make_initializer().feature_params is None
     with pytest.raises(config.ConfigError, match="early"):
         config.load(env={}, overrides={"initializer": {"early": "sometimes"}})
     with pytest.raises(ValueError, match="rho0"):  # a feature key without features is a mistake
-        make_initializer("constrained", rho0=0.2)
+        make_initializer("constrained", unpaired="marginalize", rho0=0.2)
 
 
 def test_bearings_update_the_vehicle_before_the_pair_and_the_pair_commits_the_feature(short_run):

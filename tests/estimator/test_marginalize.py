@@ -64,8 +64,8 @@ def test_rays_without_a_point_in_front_are_not_fused():
     assert_same_state(filt, untouched, atol=0.0)
 
 
-def test_marginalize_is_the_default_and_an_unknown_choice_is_refused():
-    assert DelayedParams().unpaired == "marginalize"
+def test_ray_features_are_the_default_and_an_unknown_choice_is_refused():
+    assert DelayedParams().unpaired == "ray-feature"  # marginalized when the rays do not fix a feature
     with pytest.raises(ValueError, match="initializer.unpaired"):
         DelayedParams(unpaired="keep")
 
@@ -88,7 +88,7 @@ def test_on_a_forward_camera_the_lost_candidates_constrain_the_vehicle(forward_r
 
 
 def test_a_marginalized_candidate_leaves_no_block_behind(forward_run):
-    filt = EkfSlam(filter_config_for(forward_run), make_initializer("constrained"), t0=0.0)
+    filt = EkfSlam(filter_config_for(forward_run), make_initializer("constrained", unpaired="marginalize"), t0=0.0)
     seq = Sequencer(filt)
     for e in forward_run.events():
         seq.add(e)

@@ -184,7 +184,7 @@ def test_a_ray_feature_converts_by_the_linearity_index_unless_told_never():
     init.params = DelayedParams(unpaired="ray-feature", ray_feature_convert="never")
     init._convert_linear(filt.port, [LID])
     assert LID in init.features and LID not in filt.landmarks
-    init.params = DelayedParams(unpaired="ray-feature")  # "linearity"
+    init.params = DelayedParams(unpaired="ray-feature", ray_feature_convert="linearity")
     init._convert_linear(filt.port, [LID])
     assert LID not in init.features and filt.landmarks[LID] == ("lm", LID)
 
@@ -192,3 +192,15 @@ def test_a_ray_feature_converts_by_the_linearity_index_unless_told_never():
 def test_ray_feature_convert_rejects_an_unknown_choice():
     with pytest.raises(ValueError, match="ray_feature_convert"):
         DelayedParams(unpaired="ray-feature", ray_feature_convert="later")
+
+
+def test_a_feature_that_never_converts_is_listed_as_final():
+    """The map output lists it with the landmarks (as its point); one that may still convert
+    stays among the pending features."""
+    filt, _ = _feature_filter()
+    init = filt.initializer
+    init.params = DelayedParams(unpaired="ray-feature", ray_feature_convert="never")
+    p = next(p for p in filt.pending() if p.source_id == LID)
+    assert p.feature and p.final and p.point is not None and np.all(np.isfinite(p.cov))
+    init.params = DelayedParams(unpaired="ray-feature", ray_feature_convert="linearity")
+    assert not next(p for p in filt.pending() if p.source_id == LID).final

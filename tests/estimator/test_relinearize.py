@@ -21,7 +21,7 @@ CONFIG = FilterConfig(imu_density=tuple(DENSITY), sigma_bearing=SIGMA, x0=(0.0, 
 
 def filter_on(d, seconds, **config):
     """A constrained FEJ filter fed the first ``seconds`` of the run ``d``."""
-    filt = EkfSlam(dataclasses.replace(CONFIG, x0=tuple(d["x0"]), **config), make_initializer("constrained"), t0=0.0)
+    filt = EkfSlam(dataclasses.replace(CONFIG, x0=tuple(d["x0"]), **config), make_initializer("constrained", unpaired="marginalize"), t0=0.0)
     events = sorted([s for s in d["imu"] if s.t <= seconds] + [f for f in d["frames"] if f.t <= seconds - 0.01],
                     key=lambda s: (s.t, isinstance(s, BearingFrame)))
     drive(filt, events)
@@ -165,7 +165,7 @@ def test_marginalized_candidates_are_in_the_resolve_and_out_of_the_state():
     from sim.simulate import simulate
 
     run = simulate(dataclasses.replace(load_scenario("webmap_forward"), duration_max=100.0), 7)
-    filt = EkfSlam(filter_config_for(run, relinearize_every=10**6), make_initializer("constrained"), t0=0.0,
+    filt = EkfSlam(filter_config_for(run, relinearize_every=10**6), make_initializer("constrained", unpaired="marginalize"), t0=0.0,
                    **models_for(run))
     drive(filt, run.events())
     assert filt.initializer.counters["marginalized_rows"] > 0
@@ -186,7 +186,7 @@ def test_a_measurement_the_batch_does_not_hold_stops_resolving():
 
     d = simulate(7, duration=6.0)
     filt = EkfSlam(dataclasses.replace(CONFIG, x0=tuple(d["x0"]), relinearize_every=10**6),
-                   make_initializer("constrained"), t0=0.0, updates=[BearingUpdate(), BodyVelocityUpdate()])
+                   make_initializer("constrained", unpaired="marginalize"), t0=0.0, updates=[BearingUpdate(), BodyVelocityUpdate()])
     events = sorted([s for s in d["imu"] if s.t <= 3.0] + [f for f in d["frames"] if f.t <= 2.99],
                     key=lambda s: (s.t, isinstance(s, BearingFrame)))
     drive(filt, events)

@@ -20,7 +20,7 @@ from .test_smoother import simulate
 def to_frame(d, k, **config):
     """A constrained FEJ filter fed the run ``d`` up to its ``k``-th frame (1-based) and no
     further: the filter is at that frame's time, right after its update (and re-solve)."""
-    filt = EkfSlam(dataclasses.replace(CONFIG, x0=tuple(d["x0"]), **config), make_initializer("constrained"), t0=0.0)
+    filt = EkfSlam(dataclasses.replace(CONFIG, x0=tuple(d["x0"]), **config), make_initializer("constrained", unpaired="marginalize"), t0=0.0)
     frame = d["frames"][k - 1]
     events = sorted([s for s in d["imu"] if s.t < frame.t] + d["frames"][: k - 1],
                     key=lambda s: (s.t, isinstance(s, BearingFrame)))
@@ -130,7 +130,7 @@ def test_marginalized_candidates_before_the_window_are_in_it():
 
     run = simulate_run(dataclasses.replace(load_scenario("webmap_forward"), duration_max=100.0), 7)
     filt = EkfSlam(filter_config_for(run, relinearize_every=35, relinearize_window=70),
-                   make_initializer("constrained"), t0=0.0, **models_for(run))
+                   make_initializer("constrained", unpaired="marginalize"), t0=0.0, **models_for(run))
     seq, early = Sequencer(filt), 0
     for e in run.events():
         seq.add(e)

@@ -31,6 +31,9 @@ class Pending:
     #: An inverse-depth feature in the state (an estimate fused like the map's, worth scoring),
     #: not a candidate waiting outside it with its best pair.
     feature: bool = False
+    #: A feature that stays one for life (``ray_feature_convert = "never"``): a landmark of the
+    #: map in inverse-depth form, listed with the landmarks (as this point) by the map output.
+    final: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -158,6 +161,10 @@ class Initializer(ABC):
     def candidate_count(self) -> int:
         """How many ids are being initialized (cheap: for diagnostics)."""
         return 0
+
+    def feature_count(self) -> int:
+        """How many inverse-depth features the state holds (cheap: for diagnostics)."""
+        return len(getattr(self, "features", ()))
 
     def shift_time(self, dt: float) -> None:
         """The filter's clock jumped by ``dt`` (a re-anchor): keep the candidates' ages."""

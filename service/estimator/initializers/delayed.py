@@ -103,7 +103,7 @@ class DelayedParams:
     #: on the poses that saw it (the multi-state constraint of an MSCKF), or make it a
     #: "ray-feature": an inverse-depth feature placed from all its rays at once, at their
     #: least-squares point, with no depth prior (marginalized when the rays do not meet).
-    unpaired: str = "marginalize"
+    unpaired: str = "ray-feature"
     #: A "ray-feature" is made only if its rays fix the inverse depth to this fraction of itself
     #: (sigma_rho / rho, the rays' own information, poses given); weaker, it is marginalized.
     ray_feature_rel_sigma: float = 0.25
@@ -112,13 +112,13 @@ class DelayedParams:
     #: bearing's second-order term, which dominates when a loop closes after a long drift (the
     #: forward camera's overconfidence: docs/estimator.md, "Why the ray feature was
     #: overconfident on the forward camera").
-    ray_feature_rows: str = "first"
+    ray_feature_rows: str = "latest-second-order"
     #: A ray feature converts to a point by Civera's "linearity" index, or "never": it keeps
-    #: its rows (``ray_feature_rows``) for life, and is listed as a pending feature, not a map
-    #: landmark. Converted, its later bearings are a landmark's (at the conversion's estimate
+    #: its rows (``ray_feature_rows``) for life: the map lists it among the landmarks, as a point
+    #: (``Pending.final``). Converted, its later bearings are a landmark's (at the conversion's estimate
     #: under FEJ, no second-order term): on the forward camera and densemap_range15 that is
     #: where the overconfidence left by the second-order rows came from (docs/estimator.md).
-    ray_feature_convert: str = "linearity"
+    ray_feature_convert: str = "never"
     #: A full buffer: "decide" forces a decision (the looser forced bound), "thin" only thins
     #: it, so the candidate waits for a pair that passes the quality bound (or is decided when
     #: lost or too old). On a slowly panning camera the buffer fills in 3-5 s of nearly
@@ -391,13 +391,16 @@ class DelayedInitializer(Initializer):
                 self.features[lid] = (first_t, n + 1)
         return port.fuse(rows)
 
+    def _features_never_convert(self) -> bool:
+        return (self.params.ray_feature_convert == "never" and self.params.unpaired == "ray-feature"
+                and self.params.early == "none")  # every feature is a ray feature (_fuse_features)
+
     def _convert_linear(self, port, ids) -> None:
         """Features left without a candidate (decided without a pair) convert by Civera's
         linearity index, as in the inverse-depth initializer (ray features: unless
         ``ray_feature_convert = "never"``)."""
         assert self.feature_params is not None
-        if self.params.ray_feature_convert == "never" and self.params.unpaired == "ray-feature" \
-                and self.params.early == "none":  # every feature is a ray feature (_fuse_features)
+        if self._features_never_convert():
             return
         for lid in ids:
             if lid in self.features and lid not in self.candidates and idf.is_linear(port, lid, self.feature_params):
@@ -449,7 +452,9 @@ class DelayedInitializer(Initializer):
                 )
             )
         self._pending_choice = choices
-        out += [idf.feature_pending(port, lid, first_t, n) for lid, (first_t, n) in self.features.items()]
+        final = self._features_never_convert()
+        out += [idf.feature_pending(port, lid, first_t, n, final=final and lid not in self.candidates)
+                for lid, (first_t, n) in self.features.items()]
         return out
 
     # --- internals ---------------------------------------------------------------------------

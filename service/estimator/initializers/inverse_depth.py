@@ -90,13 +90,13 @@ def convert_feature(port, lid: int) -> tuple:
     return new_key, p
 
 
-def feature_pending(port, lid: int, first_t: float, sightings: int) -> Pending:
+def feature_pending(port, lid: int, first_t: float, sightings: int, final: bool = False) -> Pending:
     f = port.mean(feature_key(lid))
     point = cov = None
     if f[3] > 0:
         point, P_f = idp.to_point(f)
         cov = P_f @ port.cov(feature_key(lid)) @ P_f.T
-    return Pending(lid, sightings, first_t, point, cov, feature=True)
+    return Pending(lid, sightings, first_t, point, cov, feature=True, final=final)
 
 
 class InverseDepthInitializer(Initializer):
