@@ -28,8 +28,9 @@ demo: $(STAMP)
 	$(BIN)/bslam demo
 
 # The committed Monte Carlo results (docs/results.md, results.json, figures/): the ten bearing-only
-# scenarios, 30 runs each, the default filter against inverse depth, the full smoother and the
-# causal optimum every 20 s (about 25 min on 2 cores; docs/evaluation.md reads them). Runs are
+# scenarios, 30 runs each, the default filter against itself marginalizing what it cannot pair
+# and against inverse depth, the full smoother and the causal optimum every 20 s (about 30 min on
+# 2 cores; docs/evaluation.md reads them). Runs are
 # cached by job and code digest in out/eval-cache, so an interrupted run resumes.
 RESULTS_SCENARIOS := corridor,webmap_fast,webmap_slow,webmap_slow_sweep,webmap_range60,webmap_forward,densemap_range15,densemap,webmap,webmap_track
 results: $(STAMP)

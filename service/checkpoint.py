@@ -554,8 +554,11 @@ def _build(body: dict, cfg):
                 _fail("state.blocks: inverse-depth features with a delayed initializer without early features")
         else:
             ini.features = _features(ini_b.get("features", []), blocks, landmarks)
-            if not set(candidates) <= set(ini.features):
-                _fail("initializer.candidates: a candidate without its early feature")
+            if ini.params.early != "none":
+                if not set(candidates) <= set(ini.features):
+                    _fail("initializer.candidates: a candidate without its early feature")
+            elif set(candidates) & set(ini.features):  # features only from unpaired candidates
+                _fail("initializer.candidates: a candidate that is also a feature, without early features")
     elif isinstance(ini, InverseDepthInitializer):
         if ini_b["kind"] != "inverse-depth":
             _fail(f"initializer: kind {ini_b['kind']!r} for an inverse-depth initializer")
@@ -624,7 +627,8 @@ def _loads(data: bytes) -> Checkpoint:
     ck = Checkpoint(VERSION, package, meta, cfg_raw, None, body)
     filt = ck.make_filter()  # builds and checks everything once
     ck.t = filt.t
-    ck.landmark_ids = list(filt.landmarks)
+    # The map's landmarks: points, and features held as such for life (as the map lists them).
+    ck.landmark_ids = list(filt.landmarks) + [p.source_id for p in filt.pending() if p.final]
     return ck
 
 

@@ -58,7 +58,7 @@ def test_round_trip_is_bit_identical_and_continues_identically(run, tmp_path, in
     assert size == path.stat().st_size and not (tmp_path / ".f.ckpt.tmp").exists()
     ck = checkpoint.read(str(path))
     assert ck.version == 1 and ck.meta["note"] == "test" and ck.config_raw == cfg.raw
-    assert ck.landmark_ids == list(filt.landmarks) and ck.t == filt.t
+    assert ck.landmark_ids == list(filt.landmarks) + [p.source_id for p in filt.pending() if p.final] and ck.t == filt.t
     restored = ck.make_filter()
     assert_same_filter(filt, restored)
     # Writing the restored filter gives the same body (the checkpoint is a fixed point).
@@ -127,7 +127,7 @@ def test_engine_restore_reanchors_on_the_first_sample_and_relocalizes(run, tmp_p
     filt = fresh.filt
     # Re-anchored at the new sample, not bridged on held inputs; the map is kept.
     assert filt.counters["reanchored"] == 1 and fresh.fusion.rejected["imu_gap"] == 0
-    assert fresh.fusion.rejected["imu_resumed"] == 1 and len(filt.landmarks) == n_lm
+    assert fresh.fusion.rejected["imu_resumed"] == 1 and len(filt.landmarks) + sum(p.final for p in filt.pending()) == n_lm
     assert filt.t > t_ck + outage
     speed = float(np.hypot(*eng.filt.state.x[1:3]))
     P = filt.state.P_vehicle

@@ -101,7 +101,7 @@ async def test_sim_service_subscriber_end_to_end(endpoint, tmp_path):
         live = [m["status"] for m in col.msgs["state"] if m["t"] is not None and m["t"] > 5.0]
         while live and live[-1] == "stale":  # the end, after the inputs stopped: checked above
             live.pop()
-        assert live.count("tracking") > 0.8 * len(live), set(live)
+        assert live.count("tracking") > 0.8 * len(live), (set(live), [(m["t"], m["flags"]) for m in col.msgs["state"] if m["status"] == "degraded"][:3])
         assert np.sqrt(np.mean(errs**2)) < 3.0 and errs[-1] < 4.0, (errs.max(), errs[-1], diag["rejected"])
         lm_err = [np.hypot(x - truth_map[i][0], y - truth_map[i][1]) for i, x, y, *_ in map_msg["landmarks"]]
         assert len(lm_err) >= 15 and np.median(lm_err) < 3.0
