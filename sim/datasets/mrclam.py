@@ -376,9 +376,19 @@ def features_at_end(filt: EkfSlam) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     they are reported beside it, since they are estimates in the state, fused like the rest."""
     out = {}
     for p in filt.pending():
-        if p.feature and p.point is not None and np.all(np.isfinite(p.cov)):
+        if p.feature and not p.final and p.point is not None and np.all(np.isfinite(p.cov)):
             out[p.source_id] = (p.point.copy(), p.cov.copy())
     return out
+
+
+def map_at_end(filt: EkfSlam) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The map as the service publishes it: the landmarks, and the features held as such for
+    life (``ray_feature_convert = "never"``) as points with their first-order covariance."""
+    lms = filt.landmark_estimates()
+    for p in filt.pending():
+        if p.final and p.point is not None and p.cov is not None and np.all(np.isfinite(p.cov)):
+            lms[p.source_id] = (p.point.copy(), p.cov.copy())
+    return lms
 
 
 def _rows(lms) -> list:
@@ -387,7 +397,7 @@ def _rows(lms) -> list:
 
 
 def result_json(ds: Dataset, rc: RunConfig, rr: RunResult) -> dict:
-    lms = rr.filt.landmark_estimates()
+    lms = map_at_end(rr.filt)
     features = features_at_end(rr.filt)
     out = {
         "landmarks": _rows(lms),
