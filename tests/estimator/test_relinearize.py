@@ -64,6 +64,11 @@ def test_resolve_with_every_bearing_is_the_smoother_on_the_mapped_landmarks():
     imu = [s for s in d["imu"] if s.t <= 30.0]
     ref = smooth(imu, frames, t0=0.0, x0=d["x0"], P0=P0, imu_density=DENSITY, sigma_bearing=SIGMA,
                  initial_landmarks={lid: filt.state.mean(k) for lid, k in filt.landmarks.items()}, max_iterations=100)
+    assert_matches_smoother(sol, ref, filt)
+
+
+def assert_matches_smoother(sol, ref, filt) -> None:
+    """The re-solve's vehicle at the end and its landmarks are the smoother's."""
     assert ref.ok
     assert abs(wrap(sol.x[0] - ref.states[-1][0])) < 1e-6
     assert np.allclose(sol.x[1:5], ref.states[-1][1:], atol=1e-4)

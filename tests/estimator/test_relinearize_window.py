@@ -13,7 +13,7 @@ from service.estimator.sequencer import run as drive
 from service.estimator.smoother import smooth
 from service.samples import BearingFrame
 
-from .test_relinearize import CONFIG, DENSITY, SIGMA, filter_on, solve
+from .test_relinearize import CONFIG, DENSITY, SIGMA, assert_matches_smoother, filter_on, solve
 from .test_smoother import simulate
 
 
@@ -100,12 +100,7 @@ def test_a_window_from_a_vehicle_prior_is_the_smoother_from_there():
     imu = [s for s in d["imu"] if s.t > a.t]
     ref = smooth(imu, frames, t0=a.t, x0=a.x, P0=a.P, imu_density=DENSITY, sigma_bearing=SIGMA,
                  initial_landmarks={lid: filt.state.mean(k) for lid, k in filt.landmarks.items()}, max_iterations=100)
-    assert ref.ok
-    assert abs(wrap(sol.x[0] - ref.states[-1][0])) < 1e-6
-    assert np.allclose(sol.x[1:5], ref.states[-1][1:], atol=1e-4)
-    for lid, key in filt.landmarks.items():
-        o = filt.state.block(key).offset
-        assert np.allclose(sol.x[o : o + 2], ref.landmarks[lid], atol=1e-3), lid
+    assert_matches_smoother(sol, ref, filt)
 
 
 def test_bounded_resolves_keep_the_history_bounded_and_the_state_healthy():
