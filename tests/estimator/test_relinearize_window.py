@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from service.estimator import relinearize
-from service.estimator.angles import wrap
 from service.estimator.filter import EkfSlam
 from service.estimator.initializers import make_initializer
 from service.estimator.sequencer import Sequencer
