@@ -158,8 +158,12 @@ class Engine:
         results = list(self.fusion.results)
         self.fusion.results.clear()
         for r in results:
-            mapped = [st for st in r.statuses if st.kind == "landmark"]
-            failing, due = self.monitor.add_frame([not st.fused for st in mapped], self._coherent(mapped))
+            # Every bearing of something already in the map: a point landmark's, or a feature's
+            # (a forward camera's map is mostly features). Coherence is judged on the points
+            # only, so a frame of features alone can flag a failure but never grow the covariance.
+            watched = [st for st in r.statuses if st.kind in ("landmark", "inverse-depth")]
+            mapped = [st for st in watched if st.kind == "landmark"]
+            failing, due = self.monitor.add_frame([not st.fused for st in watched], self._coherent(mapped))
             self.health.set(Flag.INNOVATION_FAILURES, failing)
             if due and self._may_recover():
                 self._recover("divergence", self.recovery_sigmas)

@@ -12,6 +12,7 @@ import pytest
 from service import protocol
 from service.estimator.angles import wrap
 from service.estimator.state import StateError
+from service.health import Flag
 from tests.reliability.streams import engine, error_at, feed, honest_run, records
 
 
@@ -297,3 +298,28 @@ def test_a_camera_that_stops_is_flagged_stale_and_the_status_degraded(run):
     silent = [m for m in states if 22.5 <= m["wall"] < 24.0]
     assert silent and all("camera_stale" in m["flags"] and m["status"] == "degraded" for m in silent)
     assert all(m["status"] == "tracking" for m in after(states, 30.0))
+
+
+def test_failing_bearings_of_features_flag_the_innovations_but_grow_nothing():
+    """A forward camera's map is mostly ray features: their bearings failing the gate are
+    watched as a point landmark's are (flagged, so the status is not ``tracking``), but with no
+    point landmark to judge coherence by, no recovery grows the covariance."""
+    from service.estimator.filter import FrameResult
+    from service.estimator.updater import MeasurementStatus
+
+    eng = engine()
+    P0 = eng.filt.state.P_vehicle.copy()
+    for k in range(eng.monitor.patience + 20):
+        statuses = [MeasurementStatus(float(k), 100 + i, "inverse-depth", 1.0, 0.01, 100.0, 10.0, False, "gate")
+                    for i in range(3)]
+        eng.fusion.results.append(FrameResult(float(k), statuses))
+        eng._supervise(False)
+    assert eng.health.word(None, None) & Flag.INNOVATION_FAILURES
+    assert eng.recoveries["divergence"] == 0
+    np.testing.assert_array_equal(eng.filt.state.P_vehicle, P0)
+    # The same frames of statuses no one watches (a candidate's) flag nothing.
+    quiet = engine()
+    for k in range(quiet.monitor.patience + 20):
+        quiet.fusion.results.append(FrameResult(float(k), [MeasurementStatus(float(k), 7, "stored", 1.0, 0.01, 100.0, 10.0, False, "gate")]))
+        quiet._supervise(False)
+    assert not quiet.health.word(None, None) & Flag.INNOVATION_FAILURES
