@@ -628,7 +628,7 @@ def _loads(data: bytes) -> Checkpoint:
     filt = ck.make_filter()  # builds and checks everything once
     ck.t = filt.t
     # The map's landmarks: points, and features held as such for life (as the map lists them).
-    ck.landmark_ids = list(filt.landmarks) + [p.source_id for p in filt.pending() if p.final]
+    ck.landmark_ids = list(filt.map_estimates()[0])
     return ck
 
 

@@ -309,13 +309,7 @@ class Engine:
 
     def map_message(self) -> dict:
         self.map_seq += 1
-        landmarks, pending = self.filt.landmark_estimates(), []
-        for p in self.filt.pending():
-            if p.final and p.point is not None and p.cov is not None:
-                landmarks[p.source_id] = (p.point, p.cov)  # a landmark held in inverse-depth form
-            else:
-                pending.append(p)
-        return protocol.map_message(self.filt.t, self.map_seq, landmarks, pending)
+        return protocol.map_message(self.filt.t, self.map_seq, *self.filt.map_estimates())
 
     def take_results(self) -> list:
         """Fused frames since the last call (for the per-measurement status records)."""

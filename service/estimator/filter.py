@@ -565,6 +565,18 @@ class EkfSlam:
     def pending(self) -> list[Pending]:
         return self.initializer.pending(self.port)
 
+    def map_estimates(self) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], list[Pending]]:
+        """The map as it is published: the landmarks (id -> mean, covariance), with the features
+        held as such for life (``Pending.final``) among them as points with their first-order
+        covariance, and what is still being initialized."""
+        landmarks, pending = self.landmark_estimates(), []
+        for p in self.pending():
+            if p.final and p.point is not None and p.cov is not None and np.all(np.isfinite(p.cov)):
+                landmarks[p.source_id] = (p.point, p.cov)
+            else:
+                pending.append(p)
+        return landmarks, pending
+
     @property
     def vehicle(self) -> np.ndarray:
         return self.state.x[:N_VEHICLE].copy()

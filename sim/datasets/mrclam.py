@@ -382,13 +382,9 @@ def features_at_end(filt: EkfSlam) -> dict[int, tuple[np.ndarray, np.ndarray]]:
 
 
 def map_at_end(filt: EkfSlam) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """The map as the service publishes it: the landmarks, and the features held as such for
-    life (``ray_feature_convert = "never"``) as points with their first-order covariance."""
-    lms = filt.landmark_estimates()
-    for p in filt.pending():
-        if p.final and p.point is not None and p.cov is not None and np.all(np.isfinite(p.cov)):
-            lms[p.source_id] = (p.point.copy(), p.cov.copy())
-    return lms
+    """The map as the service publishes it (``EkfSlam.map_estimates``): the landmarks, and the
+    features held as such for life as points."""
+    return {lid: (m.copy(), C.copy()) for lid, (m, C) in filt.map_estimates()[0].items()}
 
 
 def _rows(lms) -> list:

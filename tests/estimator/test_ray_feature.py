@@ -202,5 +202,21 @@ def test_a_feature_that_never_converts_is_listed_as_final():
     init.params = DelayedParams(unpaired="ray-feature", ray_feature_convert="never")
     p = next(p for p in filt.pending() if p.source_id == LID)
     assert p.feature and p.final and p.point is not None and np.all(np.isfinite(p.cov))
+    landmarks, pending = filt.map_estimates()
+    np.testing.assert_array_equal(landmarks[LID][0], p.point)
+    assert LID not in {q.source_id for q in pending} and set(filt.landmarks) <= set(landmarks)
     init.params = DelayedParams(unpaired="ray-feature", ray_feature_convert="linearity")
     assert not next(p for p in filt.pending() if p.source_id == LID).final
+    landmarks, pending = filt.map_estimates()
+    assert LID not in landmarks and LID in {q.source_id for q in pending}
+
+
+def test_a_feature_at_infinity_still_gives_a_finite_bearing_row():
+    """rho = 0 (a feature driven out to infinity): the second-order term, defined only for a
+    finite point, is left out rather than raising, which would roll back every frame that sees
+    the feature from then on."""
+    filt, z = _feature_filter()
+    off = filt.state.block(idf.feature_key(LID)).offset
+    filt.state.x[off + 3] = 0.0
+    row = idf.feature_row(filt.port, LID, z, 0.2, SIGMA, second_order=True)
+    assert row.R == SIGMA**2 and np.all(np.isfinite(row.H)) and math.isfinite(row.innovation)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import math
 import os
 import subprocess
 import sys
@@ -98,8 +99,9 @@ def test_a_virtual_cpu_away_for_the_delay_is_the_hosts(tmp_path):
         stat.write_text(_proc_stat([1000, 1000], [0, 0]))
         log = MissLog(clocks=KernelClocks(schedstat=str(sched), stat=str(stat)))
         log.step_done(time.perf_counter(), time.thread_time(), "input")
+        t0 = time.perf_counter()
         time.sleep(0.06)
-        ticks = round(0.06 * hz)
+        ticks = math.ceil((time.perf_counter() - t0) * hz) + 1  # all the wall time, however long the sleep
         stat.write_text(_proc_stat([1000 + ticks, 1000 + round((1 - lost) * ticks)], [0, 0]))
         assert log.miss(late_s=0.05, period_s=PERIOD, worker_busy=False) == cause
         m = log.stats()["latest"][-1]

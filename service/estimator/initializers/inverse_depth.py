@@ -54,7 +54,7 @@ def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None, 
         z_hat, Z_pose, Z_f = idp.predict(pose, f, pan)
     idx = np.array([*pose_idx, off, off + 1, off + 2, off + 3])
     R = sigma**2
-    if second_order:
+    if second_order and f[3] > 0:  # at or beyond infinity the point, and its term, are undefined
         R += idp.second_order_variance(f, pose[1:], port.sub_cov(np.array([off, off + 1, off + 2, off + 3,
                                                                            pose_idx[1], pose_idx[2]])))
     return Row(lid, "inverse-depth", idx, np.concatenate([Z_pose, Z_f]), wrap(z - z_hat), R)
