@@ -196,10 +196,22 @@ def _tail_run(idx: list[int]) -> tuple[int, int, int]:
     last = idx[-1] if K else 0
     if K < L or last - idx[K - L] != L - 1 or idx[K - L] < N_VEHICLE:
         return K, 0, 0
-    k = K - 1
+    # Sorted distinct indices (every caller's): idx[k:] is a run exactly when its ends are
+    # K - 1 - k apart, which holds from some k on, so the run's start is found by bisection
+    # (a candidate's 48 clone columns: 6 probes instead of 48 steps), then checked whole.
+    lo, hi = 0, K - L
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if idx[mid] >= N_VEHICLE and last - idx[mid] == K - 1 - mid:
+            hi = mid
+        else:
+            lo = mid + 1
+    k = lo
+    if idx[k:] != list(range(idx[k], last + 1)):  # the ends only looked like a run (unsorted)
+        k = K - 1
     while k > 0 and idx[k - 1] == idx[k] - 1 and idx[k - 1] >= N_VEHICLE:
         k -= 1
-    if K - k < L:  # the ends only looked like a run (unsorted indices)
+    if K - k < L:
         return K, 0, 0
     return k, idx[k], K - k
 
@@ -451,7 +463,7 @@ class State:
         G_x = np.asarray(G_x, dtype=float).reshape(size, len(idx))
         if self.n + size > self.max_dim:
             raise StateError(f"state full: {self.n} + {size} > max_dim {self.max_dim}")
-        if not np.all(np.isfinite(mean)) or not np.all(np.isfinite(G_x)):
+        if not (np.isfinite(mean).all() and np.isfinite(G_x).all()):
             raise StateError(f"block {key!r}: non-finite mean or Jacobian")
         self._reserve(self.n + size)
         self.flush()
@@ -480,7 +492,11 @@ class State:
 
     def remove_many(self, keys) -> None:
         """Drop several blocks at once: the kept states move once, in order (one pass)."""
-        gone = sorted({k: self.block(k) for k in keys}.items(), key=lambda kv: kv[1].offset)
+        blocks = self._blocks
+        try:
+            gone = sorted({k: blocks[k] for k in keys}.items(), key=lambda kv: kv[1].offset)
+        except KeyError as e:
+            raise StateError(f"no block {e.args[0]!r} in the state") from None
         if not gone:
             return
         self.flush()

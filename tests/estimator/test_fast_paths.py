@@ -403,3 +403,21 @@ def test_the_direct_lapack_qr_and_inverse_give_numpys_digits():
             np.testing.assert_array_equal(delayed.inverse(Rd), np.linalg.inv(R[:2]))
     with pytest.raises(np.linalg.LinAlgError):
         delayed.inverse(np.zeros((2, 2)))
+
+
+def test_the_tail_run_found_by_bisection_is_the_plain_scans():
+    def scan(idx):  # the definition: walk back from the end while consecutive, past the vehicle
+        k = len(idx) - 1
+        while k > 0 and idx[k - 1] == idx[k] - 1 and idx[k - 1] >= N_VEHICLE:
+            k -= 1
+        ok = len(idx) >= state_mod.RUN_BLOCK and idx[-1] >= N_VEHICLE and len(idx) - k >= state_mod.RUN_BLOCK
+        return (k, idx[k], len(idx) - k) if ok else (len(idx), 0, 0)
+
+    rng = np.random.default_rng(4)
+    for _ in range(3000):
+        head = sorted(rng.choice(40, rng.integers(0, 20), replace=False).tolist())
+        if rng.random() < 0.3:  # unsorted heads too: the ends may only look like a run
+            head = rng.integers(0, 40, len(head)).tolist()
+        s = int(rng.integers(0, 40))
+        idx = head + list(range(s, s + int(rng.integers(0, 20))))
+        assert state_mod._tail_run(idx) == scan(idx), idx

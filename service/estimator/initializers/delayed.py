@@ -340,7 +340,7 @@ class DelayedInitializer(Initializer):
         statuses: list[MeasurementStatus] = []
         if self.max_clones is None:
             self.max_clones = port.max_clones
-        if self.feature_params is not None:
+        if self.feature_params is not None and self.features:  # none: no rows to fuse
             statuses += self._fuse_features(port, pan, sigma, unmapped)
         for lid, z in unmapped:
             current = Sighting(t, z, pan, sigma, None)
@@ -575,7 +575,7 @@ class DelayedInitializer(Initializer):
                 continue
             sigma_alpha = math.sqrt(max(P[0] + P[21] - 2.0 * P[3] + va + vb, 0.0))
             score = pair_score(c1, s1, c2, s2, sn, r1, r2, va, vb, P)
-            out.append(PairEstimate(a, b, wrap(th2 - th1), r1, r2, sigma_alpha, score, (xa + r1 * c1, ya + r1 * s1),
+            out.append(PairEstimate(a, b, wrap_float(th2 - th1), r1, r2, sigma_alpha, score, (xa + r1 * c1, ya + r1 * s1),
                                     batch, i))
         return out
 
@@ -852,16 +852,18 @@ RAY_ITERATIONS = 10
 MARGINALIZE_GATE = 0.99
 
 
-def _ray_residuals(rays: list[tuple[float, float, float, float]], Lx: float, Ly: float):
+def _ray_residuals(rays: list[tuple[float, float, float, float]], Lx: float, Ly: float,
+                   _atan2=math.atan2, _wrap=wrap_float, _abs=abs):
     """The rays' weighted squared residuals at ``(Lx, Ly)`` (``rays``: angle, camera x and y,
     weight) and what a Gauss-Newton step from there needs: ``(a, b, c, gx, gy)`` of its normal
     equations ``[[a, b], [b, c]] s = [gx, gy]`` (``J^T W J`` and ``-J^T W r``), and the least
-    and largest squared distance and the largest absolute residual."""
+    and largest squared distance and the largest absolute residual. (The underscored defaults
+    are local names for the loop: global look-ups were a tenth of its cost.)"""
     cost = a = b = c = gx = gy = r_max = 0.0
     q_min, q_max = math.inf, 0.0
     for theta, cx, cy, w in rays:
         dx, dy = Lx - cx, Ly - cy
-        r = wrap_float(theta - math.atan2(dy, dx))
+        r = _wrap(theta - _atan2(dy, dx))
         cost += w * r * r
         q = dx * dx + dy * dy
         # d residual / d L = [dy, -dx] / q; the signs are applied to b and gx (exact).
@@ -876,8 +878,8 @@ def _ray_residuals(rays: list[tuple[float, float, float, float]], Lx: float, Ly:
             q_min = q
         if q > q_max:
             q_max = q
-        if abs(r) > r_max:
-            r_max = abs(r)
+        if _abs(r) > r_max:
+            r_max = _abs(r)
     return cost, (a, -b, c, -gx, gy, q_min, q_max, r_max)
 
 
