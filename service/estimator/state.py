@@ -579,8 +579,8 @@ class State:
             raise StateError(f"correction of {W.shape[0]} rows for {n} states")
         self.flush()
         self._x[:n] += dx
-        W = np.ascontiguousarray(W, dtype=float)
-        self._pending = W if self._pending is None else np.concatenate([self._pending, W], axis=1)
+        W = np.asarray(W, dtype=float)
+        self._pending = np.ascontiguousarray(W) if self._pending is None else np.concatenate([self._pending, W], axis=1)
 
     def _settle(self) -> None:
         """Apply the deferred covariance change: its lower triangle in one pass, and the

@@ -136,7 +136,7 @@ def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.n
     if not (np.isfinite(W).all() and np.isfinite(dx).all()):
         raise StateError("non-finite Kalman gain")
     assert W.shape[0] == n
-    state.apply_correction(dx, np.ascontiguousarray(W))
+    state.apply_correction(dx, W)  # made contiguous there, or joined to a deferred W by one copy
     return statuses
 
 
