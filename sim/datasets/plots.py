@@ -65,10 +65,14 @@ def map_plot(res: dict, survey: dict | None, path: str) -> None:
 
 
 def innovation_plot(rr, ds, path: str) -> None:
-    """Bearing innovations of mapped landmarks over time with their +-3 sigma (and ranges')."""
+    """Bearing innovations of mapped landmarks and features over time with their +-3 sigma (and
+    ranges'). A run whose map is all features has only the features' row."""
     plt = _plt()
     t0 = ds.odometry[0, 0]
-    kinds = [k for k in ("landmark", "range") if any(s.kind == k for s in rr.statuses)]
+    labels = {"landmark": "landmark bearing", "inverse-depth": "feature bearing", "range": "range"}
+    kinds = [k for k in labels if any(s.kind == k for s in rr.statuses)]
+    if not kinds:
+        raise ValueError("no fused measurement of a mapped landmark or feature to plot")
     fig, axes = plt.subplots(len(kinds), 1, figsize=(9, 2.8 * len(kinds)), squeeze=False, sharex=True)
     for ax, kind in zip(axes[:, 0], kinds):
         st = [s for s in rr.statuses if s.kind == kind]
@@ -76,7 +80,7 @@ def innovation_plot(rr, ds, path: str) -> None:
         nu = np.array([s.innovation for s in st])
         sd = np.sqrt([s.innovation_variance for s in st])
         fused = np.array([s.fused for s in st])
-        scale, unit = (180 / math.pi, "deg") if kind == "landmark" else (1.0, "m")
+        scale, unit = (1.0, "m") if kind == "range" else (180 / math.pi, "deg")
         ax.plot(t[fused], nu[fused] * scale, ".", ms=1.5, color="tab:blue", label="fused")
         ax.plot(t[~fused], nu[~fused] * scale, ".", ms=1.5, color="tab:red", label="gated out")
         order = np.argsort(t)
@@ -87,10 +91,10 @@ def innovation_plot(rr, ds, path: str) -> None:
         ax.plot(ts, -band, "-", color="0.4", lw=0.5)
         lim = 6 * np.median(sd) * scale * 3
         ax.set_ylim(-lim, lim)
-        ax.set_ylabel(f"{'bearing' if kind == 'landmark' else 'range'} innovation [{unit}]")
+        ax.set_ylabel(f"{labels[kind]} innovation [{unit}]")
         ax.legend(fontsize=7, loc="upper right", markerscale=5)
     axes[-1, 0].set_xlabel("time since start [s]")
-    axes[0, 0].set_title(f"MR.CLAM robot {ds.robot}: innovations of mapped landmarks", fontsize=9)
+    axes[0, 0].set_title(f"MR.CLAM robot {ds.robot}: innovations of mapped landmarks and features", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
