@@ -83,10 +83,20 @@ def second_order_variance(d, cov_d) -> float:
     camera known to a few percent of the range, larger than a 1 deg bearing's own variance from
     a fifth of it (a loop closing after a long drift, a point passed at a few metres), where one
     linearized bearing claims far more than it holds."""
-    dx, dy = float(d[0]), float(d[1])
+    return float(second_order_variances(np.reshape(d, (1, 2)), np.reshape(cov_d, (1, 2, 2)))[0])
+
+
+def second_order_variances(d, cov_d) -> np.ndarray:
+    """``second_order_variance`` of k bearings at once: ``d`` (k, 2), ``cov_d`` (k, 2, 2)."""
+    d = np.asarray(d, dtype=float)
+    S = np.asarray(cov_d, dtype=float)
+    dx, dy = d[:, 0], d[:, 1]
     q = dx * dx + dy * dy
-    if q < 1e-18:
+    if (q < 1e-18).any():
         raise ValueError("bearing undefined: the point is at the camera")
-    Z_dd = np.array([[2.0 * dx * dy, dy * dy - dx * dx], [dy * dy - dx * dx, -2.0 * dx * dy]]) / (q * q)
-    M = Z_dd @ np.asarray(cov_d, dtype=float)
-    return 0.5 * float(np.trace(M @ M))
+    # Z_dd = [[a, b], [b, -a]] / q^2; with M = Z_dd Sigma, tr(M M) = m11^2 + 2 m12 m21 + m22^2.
+    a, b = 2.0 * dx * dy, dy * dy - dx * dx
+    p, r, s = S[:, 0, 0], 0.5 * (S[:, 0, 1] + S[:, 1, 0]), S[:, 1, 1]
+    m11, m12 = a * p + b * r, a * r + b * s
+    m21, m22 = b * p - a * r, b * r - a * s
+    return 0.5 * (m11 * m11 + 2.0 * m12 * m21 + m22 * m22) / (q * q) ** 2

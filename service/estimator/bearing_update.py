@@ -7,8 +7,11 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from ..samples import BearingFrame
-from . import range_update
+from . import bearing, range_update
+from .vehicle import POSE
 
 if TYPE_CHECKING:  # pragma: no cover
     from .filter import EkfSlam
@@ -29,12 +32,16 @@ class BearingUpdate:
         rows: list[Row] = []
         unmapped: list[tuple[int, float]] = []
         ranges = dict(frame.ranges)
+        mapped = []
         for lid, z in frame.obs:
             key = filt.landmarks.get(lid)
             if key is None:
                 unmapped.append((lid, z))
-                continue
-            rows.append(filt.bearing_row(lid, "landmark", z, frame.pan, R, None, key))
+            else:
+                mapped.append((lid, z, key))
+        extra = second_order_terms(filt, [key for _, _, key in mapped]) if filt.config.second_order_bearings else None
+        for i, (lid, z, key) in enumerate(mapped):
+            rows.append(filt.bearing_row(lid, "landmark", z, frame.pan, R if extra is None else R + extra[i], None, key))
             if lid in ranges:
                 rows.append(range_update.range_row(filt, lid, ranges[lid], key, self.sigma_range**2))
         statuses = filt.fuse(rows, iterate=True)
@@ -49,3 +56,21 @@ class BearingUpdate:
         if unmapped:
             statuses += filt.initializer.process(filt.port, frame.t, frame.pan, sigma, unmapped)
         return statuses
+
+
+def second_order_terms(filt: "EkfSlam", keys) -> list[float]:
+    """The second-order variance of a bearing from the vehicle to each mapped landmark ``keys``
+    (``FilterConfig.second_order_bearings``), at the latest estimate, with the covariance of
+    the landmark relative to the camera; one gather of the covariance for the frame."""
+    if not keys:
+        return []
+    st = filt.state
+    offsets = np.array([st.block(k).offset for k in keys], dtype=np.intp)
+    idx = np.empty((len(keys), 4), dtype=np.intp)
+    idx[:, 0], idx[:, 1] = offsets, offsets + 1
+    idx[:, 2:] = (POSE[1], POSE[2])
+    S = st.sub_covs(idx)
+    # d = landmark - camera: Sigma_d = D S D^T with D = [I, -I].
+    cov_d = S[:, :2, :2] - S[:, :2, 2:] - S[:, 2:, :2] + S[:, 2:, 2:]
+    d = st.x[idx[:, :2]] - st.x[[POSE[1], POSE[2]]]
+    return bearing.second_order_variances(d, cov_d).tolist()

@@ -101,6 +101,12 @@ class FilterConfig:
     relinearize_window: int = 0
     #: The bearings a re-solve uses (``relinearize.BEARINGS``): "fused", the filter's own.
     relinearize_bearings: str = "fused"
+    #: A mapped landmark's bearing from the vehicle gets the bearing's second-order term
+    #: (``bearing.second_order_variance``) in its variance: a loop closing after a long drift,
+    #: or a landmark passed at a few metres, is then not fused as if it were linear (the
+    #: features' later bearings have it by ``initializer.ray_feature_rows``). False: the plain
+    #: EKF's first-order variance.
+    second_order_bearings: bool = True
 
     def validate(self) -> None:
         def positive(name, seq):
@@ -139,6 +145,8 @@ class FilterConfig:
                              f"got {self.relinearize_bearings!r}")
         if int(self.max_landmarks) < 1 or int(self.max_clones) < 0:
             raise ValueError("max_landmarks must be >= 1 and max_clones >= 0")
+        if not isinstance(self.second_order_bearings, bool):
+            raise ValueError(f"second_order_bearings: must be true or false, got {self.second_order_bearings!r}")
 
     @property
     def max_dim(self) -> int:

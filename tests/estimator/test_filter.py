@@ -13,9 +13,11 @@ from service.estimator.sequencer import Sequencer
 from service.samples import BearingFrame, ImuSample, SampleError
 
 LANDMARKS = {3: np.array([12.0, 8.0]), 7: np.array([-5.0, 14.0]), 9: np.array([20.0, -6.0])}
-# The textbook EKF has every Jacobian at the latest estimate: compare like with like.
+# The textbook EKF has every Jacobian at the latest estimate and first-order variances: compare
+# like with like.
 CONFIG = FilterConfig(
-    x0=(0.1, 2.0, 0.5, 0.0, 0.0), P0_sigma=(0.02, 0.1, 0.1, 0.3, 0.3), gate=1e9, jacobians="standard"
+    x0=(0.1, 2.0, 0.5, 0.0, 0.0), P0_sigma=(0.02, 0.1, 0.1, 0.3, 0.3), gate=1e9, jacobians="standard",
+    second_order_bearings=False,
 )
 
 

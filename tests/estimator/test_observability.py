@@ -128,9 +128,11 @@ def test_jacobians_key_accepts_oc_and_rejects_unknown():
 
 def loop_closure_filter(iterations, jacobians="fej"):
     """A vehicle far off its map (a loop closing): two landmarks known well, the vehicle's
-    position uncertain by metres, bearings that pull it back."""
+    position uncertain by metres, bearings that pull it back. First-order variances: the
+    frame's Gauss-Newton reference weights each bearing by its sigma alone."""
     cfg = FilterConfig(x0=(0.3, 1.0, 0.0, 4.0, -3.0), P0_sigma=(0.05, 0.1, 0.1, 3.0, 3.0), gate=1e9,
-                       jacobians=jacobians, iterations=iterations, iteration_threshold=1e-6)
+                       jacobians=jacobians, iterations=iterations, iteration_threshold=1e-6,
+                       second_order_bearings=False)
     filt = EkfSlam(cfg, make_initializer("constrained"), t0=0.0)
     rng = np.random.default_rng(3)  # the same map for every filter built here
     truth_pose = np.array([0.25, 0.0, 0.0])

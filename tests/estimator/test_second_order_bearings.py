@@ -1,0 +1,82 @@
+"""``FilterConfig.second_order_bearings``: a mapped landmark's bearing from the vehicle gets the
+bearing's second-order term in its variance."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from service.estimator import bearing
+from service.estimator.filter import EkfSlam, FilterConfig
+from service.estimator.initializers import make_initializer
+from service.samples import BearingFrame
+
+LANDMARKS = {3: np.array([12.0, 8.0]), 7: np.array([-5.0, 14.0]), 9: np.array([30.0, -6.0])}
+SIGMA = 0.01
+
+
+def test_the_batched_second_order_variances_are_the_trace_formula_row_by_row():
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(6, 2)) * 20.0
+    A = rng.normal(size=(6, 2, 2))
+    S = A @ np.swapaxes(A, 1, 2)
+    got = bearing.second_order_variances(d, S)
+    for i in range(6):
+        dx, dy = d[i]
+        q = dx * dx + dy * dy
+        H = np.array([[2 * dx * dy, dy * dy - dx * dx], [dy * dy - dx * dx, -2 * dx * dy]]) / q**2
+        assert got[i] == pytest.approx(0.5 * np.trace(H @ S[i] @ H @ S[i]), rel=1e-12)
+        assert bearing.second_order_variance(d[i], S[i]) == got[i]
+
+
+def drifted_filter(second_order: bool) -> EkfSlam:
+    """Mapped landmarks, then a vehicle whose position is known to a few metres only (a loop about
+    to close after a drift), with a correlated landmark-vehicle block."""
+    cfg = FilterConfig(sigma_bearing=SIGMA, second_order_bearings=second_order)
+    filt = EkfSlam(cfg, make_initializer("constrained"), t0=0.0)
+    for lid, lm in LANDMARKS.items():
+        filt.insert_landmark(lid, lm + 0.3, np.array([[2.0, 0.3], [0.3, 1.0]]))
+    filt.state.inflate_vehicle([0.02, 0.1, 0.1, 3.0, 2.0])
+    return filt
+
+
+def frame(filt: EkfSlam) -> BearingFrame:
+    pose = filt.state.x[[0, 3, 4]]
+    return BearingFrame(0.0, 0.0, tuple((lid, float(bearing.predict(pose, lm, 0.0, False)) + 0.002)
+                                        for lid, lm in LANDMARKS.items()), sigma=SIGMA)
+
+
+def expected_variances(filt: EkfSlam, extra: bool) -> dict[int, float]:
+    """H P H^T + sigma^2 (+ the second-order term of landmark minus camera) of each bearing, from
+    the state before the frame, read independently of the update's code."""
+    st = filt.state
+    out = {}
+    D = np.hstack([np.eye(2), -np.eye(2)])
+    for lid in LANDMARKS:
+        key = filt.landmarks[lid]
+        row = filt.bearing_row(lid, "landmark", 0.0, 0.0, SIGMA**2, None, key)
+        S = float(row.H @ st.sub_cov(row.idx) @ row.H) + SIGMA**2
+        if extra:
+            o = st.block(key).offset
+            C = st.sub_cov(np.array([o, o + 1, 3, 4]))
+            S += bearing.second_order_variance(st.mean(key) - st.x[3:5], D @ C @ D.T)
+        out[lid] = S
+    return out
+
+
+@pytest.mark.parametrize("second_order", [False, True])
+def test_a_mapped_landmarks_bearing_variance_has_the_second_order_term_when_asked(second_order):
+    filt = drifted_filter(second_order)
+    expected = expected_variances(filt, second_order)
+    plain = expected_variances(filt, False)
+    if second_order:  # 3 m of the vehicle's position at 12-30 m: not negligible next to SIGMA^2
+        assert all(expected[lid] > plain[lid] + 0.2 * SIGMA**2 for lid in LANDMARKS)
+    # Fused one after the other, so only the first bearing sees the state read above.
+    res = filt.update(frame(filt))
+    first = res.statuses[0]
+    assert first.source_id == 3 and first.kind == "landmark"
+    assert first.innovation_variance == pytest.approx(expected[3], rel=1e-9)
+
+
+def test_second_order_bearings_must_be_a_boolean():
+    with pytest.raises(ValueError, match="second_order_bearings"):
+        dataclasses.replace(FilterConfig(), second_order_bearings="yes").validate()
