@@ -853,7 +853,7 @@ MARGINALIZE_GATE = 0.99
 
 
 def _ray_residuals(rays: list[tuple[float, float, float, float]], Lx: float, Ly: float,
-                   _atan2=math.atan2, _wrap=wrap_float, _abs=abs):
+                   _atan2=math.atan2, _wrap=wrap_float):
     """The rays' weighted squared residuals at ``(Lx, Ly)`` (``rays``: angle, camera x and y,
     weight) and what a Gauss-Newton step from there needs: ``(a, b, c, gx, gy)`` of its normal
     equations ``[[a, b], [b, c]] s = [gx, gy]`` (``J^T W J`` and ``-J^T W r``), and the least
@@ -878,8 +878,10 @@ def _ray_residuals(rays: list[tuple[float, float, float, float]], Lx: float, Ly:
             q_min = q
         if q > q_max:
             q_max = q
-        if _abs(r) > r_max:
-            r_max = _abs(r)
+        if r > r_max:
+            r_max = r
+        elif -r > r_max:
+            r_max = -r
     return cost, (a, -b, c, -gx, gy, q_min, q_max, r_max)
 
 
