@@ -5,7 +5,10 @@ frame plus the bearing that initializes a candidate) on the scene of N landmarks
 the same restored state; the filter's parts are wrapped with a clock (nested parts are counted
 in their parent too) and each part's median and minimum per frame are printed, in ms.
 
-    .venv/bin/python bench/frame_parts.py [--landmarks 25] [--reps 300]
+    .venv/bin/python bench/frame_parts.py [--landmarks 25] [--reps 300] [--max-sightings 16]
+
+``--max-sightings``: the initializer's buffer (``DelayedParams.max_sightings``), which sets the
+candidate's stored sightings when the frame initializes it (the benchmark's: 16, the default).
 """
 from __future__ import annotations
 
@@ -54,8 +57,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--landmarks", type=int, default=25)
     ap.add_argument("--reps", type=int, default=300)
+    ap.add_argument("--max-sightings", type=int, default=None)
     a = ap.parse_args()
-    scene = ps.build(a.landmarks, 0)
+    scene = ps.build(a.landmarks, 0, initializer_params=None if a.max_sightings is None
+                     else {"max_sightings": a.max_sightings})
     filt = scene.filt
     snap, init_frame, frame = pk.prepare_initializing_frame(scene)
     spent: collections.Counter = collections.Counter()
@@ -71,7 +76,9 @@ def main() -> None:
 
     for owner, name, label in PARTS:
         setattr(owner, name, clocked(getattr(owner, name), label))
-    print(f"{a.landmarks} landmarks, state {filt.state.n}, {a.reps} calls each; ms per frame, median (minimum)")
+    clones = len(filt.initializer.candidates[pk.CANDIDATE_ID].stored)
+    print(f"{a.landmarks} landmarks, state {filt.state.n}, the candidate's stored sightings {clones}, "
+          f"{a.reps} calls each; ms per frame, median (minimum)")
     for which, fr in (("ordinary frame", frame), ("initializing frame", init_frame)):
         per: dict[str, list[float]] = collections.defaultdict(list)
         for _ in range(a.reps):

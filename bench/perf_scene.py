@@ -149,11 +149,12 @@ def filter_config(max_landmarks: int = MAX_LANDMARKS, **over) -> FilterConfig:
 
 
 def build(n: int, seed: int = 0, build_s: float = 10.0, config: FilterConfig | None = None,
-          initializer: str = "constrained", progress=None) -> Scene:
-    """A scene with ``n`` landmarks, built as the module docstring says."""
+          initializer: str = "constrained", progress=None, initializer_params: dict | None = None) -> Scene:
+    """A scene with ``n`` landmarks, built as the module docstring says (``initializer_params``:
+    overrides of the initializer's parameters)."""
     circle = Circle()
     cfg = config or filter_config()
-    filt = EkfSlam(cfg, make_initializer(initializer), t0=0.0)
+    filt = EkfSlam(cfg, make_initializer(initializer, **(initializer_params or {})), t0=0.0)
     filt.state.x[:] = circle.truth(0.0)
     rng = np.random.default_rng(seed)
     scene = Scene(filt, {}, circle, rng)
