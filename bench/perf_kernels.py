@@ -199,9 +199,10 @@ def filterpy_kernels(result: dict, reps: int) -> dict:
 
 
 def equivalence(n_landmarks: int = 20, steps: int = 40, seed: int = 3) -> dict:
-    """This filter (textbook Jacobians, every bearing fused) and filterpy's EKF, fed the same IMU
-    samples and frames from the same state: the largest difference of their posteriors."""
-    cfg = ps.filter_config(max_landmarks=64, jacobians="standard", gate=1e9)
+    """This filter (textbook Jacobians, first-order bearing variances, every bearing fused) and
+    filterpy's EKF, fed the same IMU samples and frames from the same state: the largest
+    difference of their posteriors."""
+    cfg = ps.filter_config(max_landmarks=64, jacobians="standard", gate=1e9, second_order_bearings=False)
     scene = ps.build(n_landmarks, seed, build_s=2.0, config=cfg)
     filt = scene.filt
     filt.t = scene.t
