@@ -18,15 +18,14 @@ Variants (``+``-joined; any other ``key=value`` is an initializer parameter):
                (ray_feature_rows=latest)
   so           their variance grown by the bearing's second-order term (with std:
                ray_feature_rows=latest-second-order, else first-second-order)
-  soall        every mapped landmark's bearing from the vehicle gets the second-order variance too
-  socnv        only the bearings of landmarks converted from ray features do
+  fo           mapped landmarks' bearings with their first-order variance only
+               (filter.second_order_bearings = false; the default before session 8)
   cnvso        a feature converts only when its bearing's second-order term is under a tenth
                of a bearing's variance (beside the linearity index)
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import os
 import sys
@@ -37,7 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from service.estimator import bearing, inverse_depth as idp  # noqa: E402
+from service.estimator import inverse_depth as idp  # noqa: E402
 from service.estimator.filter import EkfSlam  # noqa: E402
 from service.estimator.initializers import inverse_depth as idf  # noqa: E402
 from service.estimator.initializers.constrained import ConstrainedInitializer  # noqa: E402
@@ -48,26 +47,7 @@ from sim.evaluation.runner import (_nees, filter_config_for, metrics, models_for
                                    vehicle_errors)
 from sim.simulate import simulate  # noqa: E402
 
-FLAGS = ("ray", "marg", "nolater", "noconvert", "std", "so", "soall", "socnv", "cnvso")
-
-
-class SecondOrderEkf(EkfSlam):
-    """Diagnostic: a mapped landmark's bearing from the vehicle gets the bearing's second-order
-    variance (every landmark's with ``every``, else only those converted from ray features)."""
-
-    every = True
-
-    def bearing_row(self, source_id, kind, z, pan, R, clone_key, lm_key):
-        row = super().bearing_row(source_id, kind, z, pan, R, clone_key, lm_key)
-        if clone_key is not None or not (self.every or source_id in self.initializer.ctx.features):
-            return row
-        st = self.state
-        o = st.block(lm_key).offset
-        idx = np.array([o, o + 1, POSE[1], POSE[2]])
-        D = np.hstack([np.eye(2), -np.eye(2)])
-        S = D @ st.sub_cov(idx) @ D.T
-        extra = bearing.second_order_variance(st.x[[o, o + 1]] - st.x[[POSE[1], POSE[2]]], S)
-        return dataclasses.replace(row, R=row.R + extra)
+FLAGS = ("ray", "marg", "nolater", "noconvert", "std", "so", "fo", "cnvso")
 
 
 class Shared(dict):
@@ -182,10 +162,8 @@ def make_filter(run, variant):
     dp = DelayedParams(**params)
     fp = idf.InverseDepthParams(**feature) if dp.uses_features else None
     init = Probe(run, flags, dp, fp)
-    cls = EkfSlam
-    if flags & {"soall", "socnv"}:
-        cls = type("SecondOrder", (SecondOrderEkf,), {"every": "soall" in flags})
-    return cls(filter_config_for(run), init, t0=0.0, **models_for(run)), init
+    cfg = filter_config_for(run, **({"second_order_bearings": False} if "fo" in flags else {}))
+    return EkfSlam(cfg, init, t0=0.0, **models_for(run)), init
 
 
 def main() -> None:

@@ -10,6 +10,7 @@ import pytest
 from service.estimator import bearing, inverse_depth as idp
 from service.estimator.angles import wrap
 from service.estimator.initializers import inverse_depth as idf
+from service.estimator.initializers import delayed
 from service.estimator.initializers.delayed import DelayedParams
 from sim.evaluation.runner import run_filter
 from sim.scenario import load_scenario
@@ -86,7 +87,8 @@ def test_on_a_forward_camera_the_unpaired_candidates_stay_in_the_state():
     c = res.init_counters
     assert c["to_ray_feature_lost"] > 5 and c["ray_features"] > 3
     # Every one is a feature, or marginalized (no point, or rays too weak to fix the depth).
-    assert c["ray_features"] + c["ray_feature_no_point"] + c["ray_feature_weak"] >= c["to_ray_feature_lost"]
+    assert (c["ray_features"] + c["ray_feature_no_point"] + c["ray_feature_weak"] + c.get("ray_feature_at_infinity", 0)
+            >= c["to_ray_feature_lost"])
     assert c["ray_feature_weak"] > 0 and c["marginalized_rows"] > 0
 
 
@@ -220,3 +222,48 @@ def test_a_feature_at_infinity_still_gives_a_finite_bearing_row():
     filt.state.x[off + 3] = 0.0
     row = idf.feature_row(filt.port, LID, z, 0.2, SIGMA, second_order=True)
     assert row.R == SIGMA**2 and np.all(np.isfinite(row.H)) and math.isfinite(row.innovation)
+
+
+def test_depth_evidence_tends_to_the_linear_information_in_the_inverse_depth():
+    # Cameras passing a point 85 m away: the evidence against infinity is the exact likelihood
+    # ratio; the linearized (rho / sigma_rho)^2 of the rays' own information is its limit as the
+    # bearings become linear in the inverse depth all the way to zero (a shorter baseline).
+    point = np.array([80.0, 30.0])
+    w = 1.0 / math.radians(1.0) ** 2
+
+    def evidence_over_linear(step):
+        cams = [np.array([step * k, 0.0]) for k in range(8)]
+        rays = [(math.atan2(point[1] - c[1], point[0] - c[0]), c[0], c[1], w) for c in cams]
+        anchor = cams[0]
+        theta, rho = math.atan2(*(point - anchor)[::-1]), 1.0 / float(np.hypot(*(point - anchor)))
+
+        def bearings(r):  # the point moving along the anchor's ray
+            q = anchor + np.array([math.cos(theta), math.sin(theta)]) / r
+            return np.array([math.atan2(q[1] - c[1], q[0] - c[0]) for c in cams])
+
+        h = 1e-6 * rho
+        J = np.column_stack([(bearings(rho + h) - bearings(rho - h)) / (2 * h), np.ones(len(cams))])
+        linear = rho**2 / np.linalg.inv(w * J.T @ J)[0, 0]
+        return delayed.depth_evidence(rays, point) / linear
+
+    errors = [abs(evidence_over_linear(step) - 1.0) for step in (1.0, 0.1, 0.01)]
+    assert errors[0] > 0.1 and errors[1] < 0.03 and errors[2] < 0.003
+
+
+def test_a_point_on_the_line_of_motion_has_no_depth_evidence():
+    # Rays all along the motion: a point just ahead of the last camera fits them exactly, as
+    # well as infinity does; linearized there, its depth would look well fixed.
+    w = 1.0 / SIGMA**2
+    rays = [(0.0, 0.6 * k, 0.0, w) for k in range(6)]
+    assert delayed.depth_evidence(rays, np.array([3.4, 0.0])) == pytest.approx(0.0, abs=1e-9)
+    assert delayed.depth_evidence(rays, np.array([3.4, 0.3])) < 0.0  # off the line: worse than infinity
+
+
+def test_rays_along_the_motion_make_no_feature_but_are_marginalized():
+    # densemap_range15, seed 5: landmark 66 is seen 6 times in 1 s while the vehicle drives
+    # toward it (0.1 deg of true parallax); the rays' least-squares point is 0.5 m ahead of the
+    # last camera at 3.2 m instead of 16.5, its linearized relative depth sigma 0.17.
+    run = simulate(dataclasses.replace(load_scenario("densemap_range15"), duration_max=50.0), 5)
+    res = run_filter(run, "constrained")
+    assert res.init_counters["ray_feature_at_infinity"] == 1
+    assert 66 not in res.features and 66 not in res.landmarks

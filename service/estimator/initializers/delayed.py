@@ -105,7 +105,8 @@ class DelayedParams:
     #: least-squares point, with no depth prior (marginalized when the rays do not meet).
     unpaired: str = "ray-feature"
     #: A "ray-feature" is made only if its rays fix the inverse depth to this fraction of itself
-    #: (sigma_rho / rho, the rays' own information, poses given); weaker, it is marginalized.
+    #: (sigma_rho / rho, the rays' own information, poses given) and, without linearizing, fit
+    #: its point significantly better than infinity (``depth_evidence``); else it is marginalized.
     ray_feature_rel_sigma: float = 0.25
     #: A ray feature's later bearings: Jacobians at its "first" estimate (under FEJ, as a
     #: landmark's) or at the "latest"; "...-second-order": their variance also grows by the
@@ -707,6 +708,11 @@ class DelayedInitializer(Initializer):
         if not math.sqrt(noise[3, 3]) <= self.params.ray_feature_rel_sigma * f_star[3]:  # NaN too
             self.counters["ray_feature_weak"] += 1
             return self._marginalize(port, cand)
+        if not depth_evidence(self._rays(port, sights), point) >= DEPTH_EVIDENCE:
+            # Rays nearly along the motion: a point just ahead of the last camera can fit them
+            # as well as any depth, and its linearization then claims a tight depth.
+            self.counters["ray_feature_at_infinity"] += 1
+            return self._marginalize(port, cand)
         QH_p, Qnu = Q.T @ H_p, Q.T @ nu
         G_x = np.zeros((4, 3 * n))
         G_x[0, 1] = G_x[1, 2] = 1.0  # the anchor is the first clone's position
@@ -817,9 +823,7 @@ class DelayedInitializer(Initializer):
         within ``[r_min, r_max]``. The point is 2-D: each step solves its 2x2 normal equations
         in closed form, in scalar arithmetic (a candidate's ~17 rays: numpy's calls cost more
         than the arithmetic)."""
-        x = port.x[np.array([self._pose_idx(port, s) for s in sights], dtype=np.intp)].tolist()
-        # Per ray: its angle in the world (heading + pan + bearing), its camera, its weight.
-        rays = [(psi + (s.pan + s.z), cx, cy, 1.0 / (s.sigma * s.sigma)) for (psi, cx, cy), s in zip(x, sights)]
+        rays = self._rays(port, sights)
         Lx, Ly = float(start[0]), float(start[1])
         cost, normal = _ray_residuals(rays, Lx, Ly)
         for _ in range(RAY_ITERATIONS):
@@ -845,6 +849,15 @@ class DelayedInitializer(Initializer):
             return None
         return np.array([Lx, Ly])
 
+    def _rays(self, port, sights: list[Sighting]) -> list[tuple[float, float, float, float]]:
+        """Per sighting: its ray's angle in the world (heading + pan + bearing) and its camera
+        at the latest estimates, and its weight."""
+        x = port.x[np.array([self._pose_idx(port, s) for s in sights], dtype=np.intp)].tolist()
+        return [(psi + (s.pan + s.z), cx, cy, 1.0 / (s.sigma * s.sigma)) for (psi, cx, cy), s in zip(x, sights)]
+
+#: A ray feature's rays must fit its point better than any point at infinity by this much
+#: (``depth_evidence``): chi-square(1) at 99%, a finite depth significant at 1%.
+DEPTH_EVIDENCE = 6.63
 #: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
 RAY_ITERATIONS = 10
 #: Joint chi-square probability a marginalized candidate's rows must pass together (one
@@ -883,6 +896,18 @@ def _ray_residuals(rays: list[tuple[float, float, float, float]], Lx: float, Ly:
         elif -r > r_max:
             r_max = -r
     return cost, (a, -b, c, -gx, gy, q_min, q_max, r_max)
+
+
+def depth_evidence(rays: list[tuple[float, float, float, float]], point) -> float:
+    """How much better ``rays`` (``_ray_residuals``' tuples) fit ``point`` than any point at
+    infinity: the rise of their weighted squared residuals from ``point`` to the best common
+    direction (a likelihood ratio, chi-square(1) if the depth were unknown). For a linear problem
+    it is ``(rho / sigma_rho)^2``; unlike that, it does not trust a linearization at ``point``."""
+    cost_point = _ray_residuals(rays, float(point[0]), float(point[1]))[0]
+    theta0 = rays[0][0]
+    offsets = [(wrap_float(theta - theta0), w) for theta, _, _, w in rays]
+    mean = sum(o * w for o, w in offsets) / sum(w for _, w in offsets)
+    return sum(w * (o - mean) ** 2 for o, w in offsets) - cost_point
 
 
 def pair_score(c1, s1, c2, s2, sn, r1, r2, va, vb, P) -> float:
