@@ -259,11 +259,18 @@ def test_a_point_on_the_line_of_motion_has_no_depth_evidence():
     assert delayed.depth_evidence(rays, np.array([3.4, 0.3])) < 0.0  # off the line: worse than infinity
 
 
-def test_rays_along_the_motion_make_no_feature_but_are_marginalized():
+def test_rays_along_the_motion_make_no_feature_when_depth_evidence_is_asked():
     # densemap_range15, seed 5: landmark 66 is seen 6 times in 1 s while the vehicle drives
     # toward it (0.1 deg of true parallax); the rays' least-squares point is 0.5 m ahead of the
     # last camera at 3.2 m instead of 16.5, its linearized relative depth sigma 0.17.
     run = simulate(dataclasses.replace(load_scenario("densemap_range15"), duration_max=50.0), 5)
-    res = run_filter(run, "constrained")
-    assert res.init_counters["ray_feature_at_infinity"] == 1
-    assert 66 not in res.features and 66 not in res.landmarks
+    plain = run_filter(run, "constrained")
+    assert "ray_feature_at_infinity" not in plain.init_counters and 66 in plain.features
+    asked = run_filter(run, "constrained", {"ray_feature_min_evidence": 6.63})
+    assert asked.init_counters["ray_feature_at_infinity"] == 1
+    assert 66 not in asked.features and 66 not in asked.landmarks
+
+
+def test_ray_feature_min_evidence_must_not_be_negative():
+    with pytest.raises(ValueError, match="ray_feature_min_evidence"):
+        DelayedParams(ray_feature_min_evidence=-1.0)

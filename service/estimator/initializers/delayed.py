@@ -105,9 +105,14 @@ class DelayedParams:
     #: least-squares point, with no depth prior (marginalized when the rays do not meet).
     unpaired: str = "ray-feature"
     #: A "ray-feature" is made only if its rays fix the inverse depth to this fraction of itself
-    #: (sigma_rho / rho, the rays' own information, poses given) and, without linearizing, fit
-    #: its point significantly better than infinity (``depth_evidence``); else it is marginalized.
+    #: (sigma_rho / rho, the rays' own information, poses given); weaker, it is marginalized.
     ray_feature_rel_sigma: float = 0.25
+    #: And only if, without linearizing, its rays fit its point better than any point at
+    #: infinity by this much (``depth_evidence``, a likelihood ratio: 6.63 is chi-square(1) at
+    #: 99%); else it is dropped (counted: ``ray_feature_at_infinity``). 0: no such test (the
+    #: default: on the shipped scenarios it removes 5 of densemap_range15's 43 outliers and
+    #: nothing else measurable, and makes MR.CLAM robot 1's map worse; docs/estimator.md).
+    ray_feature_min_evidence: float = 0.0
     #: A ray feature's later bearings: Jacobians at its "first" estimate (under FEJ, as a
     #: landmark's) or at the "latest"; "...-second-order": their variance also grows by the
     #: bearing's second-order term, which dominates when a loop closes after a long drift (the
@@ -128,7 +133,10 @@ class DelayedParams:
 
     def __post_init__(self) -> None:
         require_positive_fields(self, skip=("early", "unpaired", "full_buffer", "ray_feature_rows",
-                                             "ray_feature_convert"))
+                                             "ray_feature_convert", "ray_feature_min_evidence"))
+        if not (math.isfinite(self.ray_feature_min_evidence) and self.ray_feature_min_evidence >= 0.0):
+            raise ValueError(f"initializer.ray_feature_min_evidence: must be finite and >= 0, "
+                             f"got {self.ray_feature_min_evidence}")
         if self.early not in EARLY:
             raise ValueError(f"initializer.early: choose one of {', '.join(EARLY)}, got {self.early!r}")
         if self.unpaired not in UNPAIRED:
@@ -708,11 +716,13 @@ class DelayedInitializer(Initializer):
         if not math.sqrt(noise[3, 3]) <= self.params.ray_feature_rel_sigma * f_star[3]:  # NaN too
             self.counters["ray_feature_weak"] += 1
             return self._marginalize(port, cand)
-        if not depth_evidence(self._rays(port, sights), point) >= DEPTH_EVIDENCE:
+        if self.params.ray_feature_min_evidence > 0.0 and not (
+                depth_evidence(self._rays(port, sights), point) >= self.params.ray_feature_min_evidence):
             # Rays nearly along the motion: a point just ahead of the last camera can fit them
-            # as well as any depth, and its linearization then claims a tight depth.
+            # as well as any depth, and its linearization then claims a tight depth. Its rays
+            # are not marginalized either: that would linearize them at the same point.
             self.counters["ray_feature_at_infinity"] += 1
-            return self._marginalize(port, cand)
+            return []
         QH_p, Qnu = Q.T @ H_p, Q.T @ nu
         G_x = np.zeros((4, 3 * n))
         G_x[0, 1] = G_x[1, 2] = 1.0  # the anchor is the first clone's position
@@ -855,9 +865,6 @@ class DelayedInitializer(Initializer):
         x = port.x[np.array([self._pose_idx(port, s) for s in sights], dtype=np.intp)].tolist()
         return [(psi + (s.pan + s.z), cx, cy, 1.0 / (s.sigma * s.sigma)) for (psi, cx, cy), s in zip(x, sights)]
 
-#: A ray feature's rays must fit its point better than any point at infinity by this much
-#: (``depth_evidence``): chi-square(1) at 99%, a finite depth significant at 1%.
-DEPTH_EVIDENCE = 6.63
 #: Gauss-Newton iterations of a committed landmark's rays (a few suffice from the pair's point).
 RAY_ITERATIONS = 10
 #: Joint chi-square probability a marginalized candidate's rows must pass together (one
