@@ -495,8 +495,8 @@ class State:
         blocks = self._blocks
         try:
             gone = sorted({k: blocks[k] for k in keys}.items(), key=lambda kv: kv[1].offset)
-        except KeyError as e:
-            raise StateError(f"no block {e.args[0]!r} in the state") from None
+        except KeyError as missing:
+            raise StateError(f"no block {missing.args[0]!r} in the state") from None
         if not gone:
             return
         self.flush()
