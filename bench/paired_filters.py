@@ -68,6 +68,7 @@ def main() -> None:
     ap.add_argument("--cache", required=True, type=Path)
     ap.add_argument("--scenarios", required=True)
     ap.add_argument("--runs", type=int, default=30)
+    ap.add_argument("--seed0", type=int, default=0)
     ap.add_argument("--key")
     ap.add_argument("--initializer", default="constrained")
     ap.add_argument("--init", action="append", default=[], help="initializer key=value")
@@ -76,7 +77,7 @@ def main() -> None:
     args = ap.parse_args()
     init_params, filter_params = key_values(args.init), key_values(args.filter)
     jobs = [(cached(args.cache, sc, seed, args.key), sc, seed, args.initializer, init_params, filter_params)
-            for sc in args.scenarios.split(",") for seed in range(args.runs)]
+            for sc in args.scenarios.split(",") for seed in range(args.seed0, args.seed0 + args.runs)]
     with mp.get_context("fork").Pool(args.jobs) as pool:
         results = list(pool.imap(job, jobs))
     print("| scenario (runs) | position RMSE (m): cached -> this tree | ratio to the causal optimum | pose ANEES "

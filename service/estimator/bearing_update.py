@@ -11,7 +11,6 @@ import numpy as np
 
 from ..samples import BearingFrame
 from . import bearing, range_update
-from .vehicle import POSE
 
 if TYPE_CHECKING:  # pragma: no cover
     from .filter import EkfSlam
@@ -32,18 +31,20 @@ class BearingUpdate:
         rows: list[Row] = []
         unmapped: list[tuple[int, float]] = []
         ranges = dict(frame.ranges)
-        mapped = []
+        bearing_rows: list[Row] = []
         for lid, z in frame.obs:
             key = filt.landmarks.get(lid)
             if key is None:
                 unmapped.append((lid, z))
-            else:
-                mapped.append((lid, z, key))
-        extra = second_order_terms(filt, [key for _, _, key in mapped]) if filt.config.second_order_bearings else None
-        for i, (lid, z, key) in enumerate(mapped):
-            rows.append(filt.bearing_row(lid, "landmark", z, frame.pan, R if extra is None else R + extra[i], None, key))
+                continue
+            row = filt.bearing_row(lid, "landmark", z, frame.pan, R, None, key)
+            rows.append(row)
+            bearing_rows.append(row)
             if lid in ranges:
                 rows.append(range_update.range_row(filt, lid, ranges[lid], key, self.sigma_range**2))
+        if filt.config.second_order_bearings and bearing_rows:
+            for row, extra in zip(bearing_rows, second_order_terms(filt, bearing_rows)):
+                row.R += extra
         statuses = filt.fuse(rows, iterate=True)
         if ranges:
             left = []
@@ -58,19 +59,24 @@ class BearingUpdate:
         return statuses
 
 
-def second_order_terms(filt: "EkfSlam", keys) -> list[float]:
-    """The second-order variance of a bearing from the vehicle to each mapped landmark ``keys``
+def second_order_terms(filt: "EkfSlam", rows: list["Row"]) -> list[float]:
+    """The second-order variance of each bearing row from the vehicle to a mapped landmark
     (``FilterConfig.second_order_bearings``), at the latest estimate, with the covariance of
-    the landmark relative to the camera; one gather of the covariance for the frame."""
-    if not keys:
-        return []
+    the landmark relative to the camera; one gather of the covariance for the frame. A bearing's
+    variance never exceeds an angle's spread uniformly over the circle (pi^2 / 3): where the
+    first-order variance is already near that (a vehicle lost by tens of metres after an
+    outage), the term adds only what is left below it, as its expansion means nothing there."""
     st = filt.state
-    offsets = np.array([st.block(k).offset for k in keys], dtype=np.intp)
-    idx = np.empty((len(keys), 4), dtype=np.intp)
-    idx[:, 0], idx[:, 1] = offsets, offsets + 1
-    idx[:, 2:] = (POSE[1], POSE[2])
-    S = st.sub_covs(idx)
-    # d = landmark - camera: Sigma_d = D S D^T with D = [I, -I].
-    cov_d = S[:, :2, :2] - S[:, :2, 2:] - S[:, 2:, :2] + S[:, 2:, 2:]
-    d = st.x[idx[:, :2]] - st.x[[POSE[1], POSE[2]]]
-    return bearing.second_order_variances(d, cov_d).tolist()
+    idx = np.array([row.idx for row in rows], dtype=np.intp)  # psi, x, y of the camera, then the landmark
+    H = np.array([row.H for row in rows])
+    P = st.sub_covs(idx)
+    first_order = np.einsum("ki,kij,kj->k", H, P, H) + np.array([row.R for row in rows])
+    # d = landmark - camera: Sigma_d = D P D^T with D = [0, -I, I] over (psi, camera, landmark).
+    cov_d = P[:, 3:, 3:] - P[:, 3:, 1:3] - P[:, 1:3, 3:] + P[:, 1:3, 1:3]
+    d = st.x[idx[:, 3:]] - st.x[idx[:, 1:3]]
+    term = bearing.second_order_variances(d, cov_d)
+    return np.minimum(term, np.maximum(UNIFORM_ANGLE_VARIANCE - first_order, 0.0)).tolist()
+
+
+#: The variance of an angle spread uniformly over the circle: what no bearing's can exceed.
+UNIFORM_ANGLE_VARIANCE = math.pi**2 / 3.0

@@ -1,6 +1,7 @@
 """``FilterConfig.second_order_bearings``: a mapped landmark's bearing from the vehicle gets the
 bearing's second-order term in its variance."""
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -28,26 +29,27 @@ def test_the_batched_second_order_variances_are_the_trace_formula_row_by_row():
         assert bearing.second_order_variance(d[i], S[i]) == got[i]
 
 
-def drifted_filter(second_order: bool) -> EkfSlam:
+def drifted_filter(second_order: bool, sigmas=(0.02, 0.1, 0.1, 3.0, 2.0)) -> EkfSlam:
     """Mapped landmarks, then a vehicle whose position is known to a few metres only (a loop about
     to close after a drift), with a correlated landmark-vehicle block."""
     cfg = FilterConfig(sigma_bearing=SIGMA, second_order_bearings=second_order)
     filt = EkfSlam(cfg, make_initializer("constrained"), t0=0.0)
     for lid, lm in LANDMARKS.items():
         filt.insert_landmark(lid, lm + 0.3, np.array([[2.0, 0.3], [0.3, 1.0]]))
-    filt.state.inflate_vehicle([0.02, 0.1, 0.1, 3.0, 2.0])
+    filt.state.inflate_vehicle(list(sigmas))
     return filt
 
 
-def frame(filt: EkfSlam) -> BearingFrame:
+def frame(filt: EkfSlam, order=tuple(LANDMARKS)) -> BearingFrame:
     pose = filt.state.x[[0, 3, 4]]
-    return BearingFrame(0.0, 0.0, tuple((lid, float(bearing.predict(pose, lm, 0.0, False)) + 0.002)
-                                        for lid, lm in LANDMARKS.items()), sigma=SIGMA)
+    return BearingFrame(0.0, 0.0, tuple((lid, float(bearing.predict(pose, LANDMARKS[lid], 0.0, False)) + 0.002)
+                                        for lid in order), sigma=SIGMA)
 
 
 def expected_variances(filt: EkfSlam, extra: bool) -> dict[int, float]:
-    """H P H^T + sigma^2 (+ the second-order term of landmark minus camera) of each bearing, from
-    the state before the frame, read independently of the update's code."""
+    """H P H^T + sigma^2 (+ the second-order term of landmark minus camera, up to an angle's
+    uniform variance pi^2 / 3) of each bearing, from the state before the frame, read
+    independently of the update's code."""
     st = filt.state
     out = {}
     D = np.hstack([np.eye(2), -np.eye(2)])
@@ -58,7 +60,8 @@ def expected_variances(filt: EkfSlam, extra: bool) -> dict[int, float]:
         if extra:
             o = st.block(key).offset
             C = st.sub_cov(np.array([o, o + 1, 3, 4]))
-            S += bearing.second_order_variance(st.mean(key) - st.x[3:5], D @ C @ D.T)
+            term = bearing.second_order_variance(st.mean(key) - st.x[3:5], D @ C @ D.T)
+            S += min(term, max(math.pi**2 / 3 - S, 0.0))
         out[lid] = S
     return out
 
@@ -75,6 +78,22 @@ def test_a_mapped_landmarks_bearing_variance_has_the_second_order_term_when_aske
     first = res.statuses[0]
     assert first.source_id == 3 and first.kind == "landmark"
     assert first.innovation_variance == pytest.approx(expected[3], rel=1e-9)
+
+
+def test_a_lost_vehicles_bearing_variance_stops_at_an_angles_uniform_variance():
+    # 40 m of position sigma after an outage, a heading known to 1 rad: the term alone would be
+    # (40 / 12)^4 rad^2; it only fills what the first-order variance leaves below pi^2 / 3, so
+    # the bearings still relocalize the vehicle (tests/reliability: a clock jump, a restore).
+    filt = drifted_filter(True, sigmas=(1.0, 0.1, 0.1, 40.0, 40.0))
+    expected = expected_variances(filt, True)
+    plain = expected_variances(filt, False)
+    # Landmarks 3 and 7 (12-15 m): the first-order variance is already over the bound, nothing is
+    # added; landmark 9 (30 m): the term fills it up to the bound exactly.
+    assert all(plain[lid] > math.pi**2 / 3 and expected[lid] == plain[lid] for lid in (3, 7))
+    assert plain[9] < math.pi**2 / 3 and expected[9] == pytest.approx(math.pi**2 / 3, rel=1e-12)
+    res = filt.update(frame(filt, order=(9, 3, 7)))
+    assert res.statuses[0].source_id == 9
+    assert res.statuses[0].innovation_variance == pytest.approx(math.pi**2 / 3, rel=1e-9)
 
 
 def test_second_order_bearings_must_be_a_boolean():
