@@ -22,7 +22,11 @@ SPEED = 10.0
 
 
 def service_config(endpoint, **extra):
-    over = {"zenoh": {"listen": endpoint}, "loop": {"latency": "1.0"}}
+    # The health limit on fusion lag is in data time, meant for real time: at SPEED times real
+    # time the same wall-clock allowance is SPEED times as long (the test checks the estimate,
+    # not how fast this machine is).
+    over = {"zenoh": {"listen": endpoint}, "loop": {"latency": "1.0"},
+            "health": {"fusion_lag_max": str(0.5 * SPEED)}}
     for section, kv in extra.items():
         over.setdefault(section, {}).update(kv)
     return config.load(env={}, overrides=over)

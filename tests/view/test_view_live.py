@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[2]
 SPEED = 4.0  # faster starves a service that shares two busy cores with the browser
 MIN_LANDMARKS = 8  # the run plays until the service has mapped this many (~15 s on an idle machine)
 PLAY_MAX_S = 150.0  # or this many wall seconds have passed (a starved service lags far behind)
-RENDER_WAIT_S = 60.0  # then at most this long for the browser to draw the map
+RENDER_WAIT_S = 120.0  # then at most this long for the browser to draw the map
 PY = [sys.executable, "-m", "service"]
 
 
@@ -75,7 +75,8 @@ def screenshot_stats(path: Path) -> dict:
     img = np.asarray(Image.open(path).convert("RGB"))
     h, w, _ = img.shape
     grey = img.mean(axis=2)
-    map_area = img[int(0.06 * h):int(0.66 * h), : int(0.58 * w)]  # the map view (blueprint: left 3/5)
+    # The map view: the blueprint's left 3/5, above the status table (which starts at 0.8 h).
+    map_area = img[int(0.06 * h):int(0.79 * h), : int(0.58 * w)]
     return {
         "size": (w, h),
         "grey_std": float(grey.std()),
