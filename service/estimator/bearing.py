@@ -86,6 +86,19 @@ def second_order_variance(d, cov_d) -> float:
     return float(second_order_variances(np.reshape(d, (1, 2)), np.reshape(cov_d, (1, 2, 2)))[0])
 
 
+#: The variance of an angle spread uniformly over the circle: what no bearing's can exceed.
+UNIFORM_ANGLE_VARIANCE = math.pi**2 / 3.0
+
+
+def bounded_second_order(term, first_order):
+    """The part of second-order terms ``term`` that a bearing's variance can take on top of its
+    first-order innovation variance ``first_order`` (both rad^2, scalars or arrays): never past
+    an angle's uniform variance (pi^2 / 3). Where the first-order variance is already near that
+    (a vehicle lost by tens of metres after an outage), the expansion means nothing, and an
+    unbounded term would keep the bearings from ever relocalizing the vehicle."""
+    return np.minimum(term, np.maximum(UNIFORM_ANGLE_VARIANCE - np.asarray(first_order, dtype=float), 0.0))
+
+
 def second_order_variances(d, cov_d) -> np.ndarray:
     """``second_order_variance`` of k bearings at once: ``d`` (k, 2), ``cov_d`` (k, 2, 2)."""
     d = np.asarray(d, dtype=float)

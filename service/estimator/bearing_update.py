@@ -62,10 +62,8 @@ class BearingUpdate:
 def second_order_terms(filt: "EkfSlam", rows: list["Row"]) -> list[float]:
     """The second-order variance of each bearing row from the vehicle to a mapped landmark
     (``FilterConfig.second_order_bearings``), at the latest estimate, with the covariance of
-    the landmark relative to the camera; one gather of the covariance for the frame. A bearing's
-    variance never exceeds an angle's spread uniformly over the circle (pi^2 / 3): where the
-    first-order variance is already near that (a vehicle lost by tens of metres after an
-    outage), the term adds only what is left below it, as its expansion means nothing there."""
+    the landmark relative to the camera; one gather of the covariance for the frame; bounded
+    by ``bearing.bounded_second_order``."""
     st = filt.state
     idx = np.array([row.idx for row in rows], dtype=np.intp)  # psi, x, y of the camera, then the landmark
     H = np.array([row.H for row in rows])
@@ -75,8 +73,4 @@ def second_order_terms(filt: "EkfSlam", rows: list["Row"]) -> list[float]:
     cov_d = P[:, 3:, 3:] - P[:, 3:, 1:3] - P[:, 1:3, 3:] + P[:, 1:3, 1:3]
     d = st.x[idx[:, 3:]] - st.x[idx[:, 1:3]]
     term = bearing.second_order_variances(d, cov_d)
-    return np.minimum(term, np.maximum(UNIFORM_ANGLE_VARIANCE - first_order, 0.0)).tolist()
-
-
-#: The variance of an angle spread uniformly over the circle: what no bearing's can exceed.
-UNIFORM_ANGLE_VARIANCE = math.pi**2 / 3.0
+    return bearing.bounded_second_order(term, first_order).tolist()

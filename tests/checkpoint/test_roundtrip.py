@@ -1,4 +1,6 @@
 """A checkpoint restores the filter exactly, and the restored filter goes on exactly as the original."""
+import dataclasses
+import math
 import os
 
 import numpy as np
@@ -8,6 +10,8 @@ from service import checkpoint, protocol
 from service.engine import Engine
 from service.health import Flag, names
 from service.samples import ImuSample
+from sim.scenario import load_scenario
+from sim.simulate import simulate
 
 from .conftest import feed, filter_after, make_cfg
 
@@ -99,13 +103,7 @@ def test_engine_restore_reanchors_on_the_first_sample_and_relocalizes(run, tmp_p
     eng = Engine(cfg, log_interval=1e9)
     events = list(run.events())
     t_stop = 30.0
-
-    def ingest(e, engine):
-        if isinstance(e, ImuSample):
-            engine.ingest("imu", protocol.encode_imu([e]))
-        else:
-            engine.ingest("bearings", protocol.encode_bearings(e))
-
+    ingest = _ingest
     for e in events:
         if e.t > t_stop:
             break
@@ -184,3 +182,40 @@ def test_writer_counts_and_reports_errors(run, tmp_path):
     bad = checkpoint.Writer(str(tmp_path / "no" / "such" / "dir.ckpt"), 1.0, cfg.raw)
     bad.close(filt)
     assert bad.stats()["errors"] == 1 and "write" in bad.stats()["last_error"]
+
+
+def test_a_map_of_ray_features_only_relocalizes_a_restored_vehicle(tmp_path):
+    """A fixed forward camera (webmap_forward) maps ray features and no landmark: after a restore
+    and a 4 s outage (position sigma near 20 m) those features alone must relocalize the vehicle
+    (their second-order term is bounded as a landmark's is, tests/estimator)."""
+    run = simulate(dataclasses.replace(load_scenario("webmap_forward"), duration_max=300.0), 3)
+    cfg = make_cfg()
+    eng = Engine(cfg, log_interval=1e9)
+    events = list(run.events())
+    t_stop, outage = 250.0, 4.0
+    for e in events:
+        if e.t > t_stop:
+            break
+        _ingest(e, eng)
+    assert not eng.filt.landmarks and len(eng.filt.initializer.features) >= 5
+    fresh = Engine(cfg, log_interval=1e9)
+    fresh.restore(checkpoint.loads(checkpoint.dumps(eng.filt, cfg.raw)))
+    later = [e for e in events if e.t > eng.filt.t + outage]
+    later = later[next(i for i, e in enumerate(later) if isinstance(e, ImuSample)):]
+    _ingest(later[0], fresh)
+    assert fresh.status() == "relocalizing" and np.sqrt(fresh.filt.state.P_vehicle[3, 3]) > 10.0
+    for e in later[1:]:
+        if e.t > later[0].t + 40.0:
+            break
+        _ingest(e, fresh)
+    assert fresh.status() == "tracking", names(fresh.health_word())
+    x, P = fresh.filt.state.x, fresh.filt.state.P_vehicle
+    truth = run.truth_at(fresh.filt.t)
+    assert math.hypot(x[3] - truth[3], x[4] - truth[4]) < 3.0 * math.sqrt(max(P[3, 3], P[4, 4]))
+
+
+def _ingest(e, engine):
+    if isinstance(e, ImuSample):
+        engine.ingest("imu", protocol.encode_imu([e]))
+    else:
+        engine.ingest("bearings", protocol.encode_bearings(e))

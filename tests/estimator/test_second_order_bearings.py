@@ -99,3 +99,29 @@ def test_a_lost_vehicles_bearing_variance_stops_at_an_angles_uniform_variance():
 def test_second_order_bearings_must_be_a_boolean():
     with pytest.raises(ValueError, match="second_order_bearings"):
         dataclasses.replace(FilterConfig(), second_order_bearings="yes").validate()
+
+
+@pytest.mark.parametrize("position_sigma, bounded", [(1.0, False), (12.0, True)])
+def test_a_ray_features_bearing_variance_has_the_same_bound(position_sigma, bounded):
+    # A forward camera's map is all ray features (no landmark row to relocalize on): their rows
+    # take the term under the same bound as a landmark's, or a lost vehicle never relocalizes.
+    from service.estimator import inverse_depth as idp
+    from service.estimator.initializers import inverse_depth as idf
+
+    filt = EkfSlam(FilterConfig(sigma_bearing=SIGMA), make_initializer("constrained"), t0=0.0)
+    port = filt.port
+    idf.start_feature(port, 4, 0.3, 0.0, SIGMA, idf.InverseDepthParams(rho0=0.1, sigma_rho=0.02))
+    filt.state.inflate_vehicle([0.05, 0.1, 0.1, position_sigma, position_sigma])
+    plain = idf.feature_row(port, 4, 0.31, 0.0, SIGMA)
+    row = idf.feature_row(port, 4, 0.31, 0.0, SIGMA, second_order=True)
+    assert plain.R == SIGMA**2 and (row.H == plain.H).all()
+    first_order = float(row.H @ filt.state.sub_cov(row.idx) @ row.H) + SIGMA**2
+    o = port.offset(idf.feature_key(4))
+    term = idp.second_order_variance(port.mean(idf.feature_key(4)), filt.state.x[3:5],
+                                     filt.state.sub_cov(np.array([o, o + 1, o + 2, o + 3, 3, 4])))
+    if bounded:  # 12 m of position at 10 m of depth: the expansion would pass the circle's variance
+        assert first_order < math.pi**2 / 3 < first_order + term
+        assert first_order - SIGMA**2 + row.R == pytest.approx(math.pi**2 / 3, rel=1e-12)
+    else:
+        assert first_order + term < math.pi**2 / 3
+        assert row.R == pytest.approx(SIGMA**2 + term, rel=1e-12) and term > 0.1 * SIGMA**2

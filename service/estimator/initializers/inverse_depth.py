@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import bearing
 from .. import inverse_depth as idp
 from ..angles import wrap
 from ..updater import Row
@@ -53,11 +54,18 @@ def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None, 
     else:
         z_hat, Z_pose, Z_f = idp.predict(pose, f, pan)
     idx = np.array([*pose_idx, off, off + 1, off + 2, off + 3])
+    H = np.concatenate([Z_pose, Z_f])
     R = sigma**2
     if second_order and f[3] > 0:  # at or beyond infinity the point, and its term, are undefined
-        R += idp.second_order_variance(f, pose[1:], port.sub_cov(np.array([off, off + 1, off + 2, off + 3,
-                                                                           pose_idx[1], pose_idx[2]])))
-    return Row(lid, "inverse-depth", idx, np.concatenate([Z_pose, Z_f]), wrap(z - z_hat), R)
+        P = port.sub_cov(idx)  # psi, x, y of the camera, then the feature
+        term = idp.second_order_variance(f, pose[1:], P[np.ix_(_FEATURE_THEN_CAMERA, _FEATURE_THEN_CAMERA)])
+        R += float(bearing.bounded_second_order(term, float(H @ P @ H) + R))
+    return Row(lid, "inverse-depth", idx, H, wrap(z - z_hat), R)
+
+
+#: Where the feature and the camera's position sit in a feature row's ``idx``, in the order
+#: ``inverse_depth.second_order_variance`` takes them.
+_FEATURE_THEN_CAMERA = np.array([3, 4, 5, 6, 1, 2])
 
 
 def start_feature(port, lid: int, z: float, pan: float, sigma: float, params: InverseDepthParams,
