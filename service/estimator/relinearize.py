@@ -476,16 +476,16 @@ def solve_window(history: History, t: float, x: np.ndarray, blocks: dict, landma
     e_w = np.array([1.0 / e[4] for e in early], dtype=float)
 
     # The prior: the anchor's mean and covariance over its vehicle, landmarks and poses.
-    cols, idx, psi = [np.arange(N_VEHICLE)], [np.arange(N_VEHICLE)], [True] + [False] * (N_VEHICLE - 1)
+    col_parts, idx_parts, psi = [np.arange(N_VEHICLE)], [np.arange(N_VEHICLE)], [True] + [False] * (N_VEHICLE - 1)
     for lid, key in a.landmarks.items():
-        cols.append(lm0 + 2 * lm_pos[lid] + np.arange(2))
-        idx.append(a.blocks[key].offset + np.arange(2))
+        col_parts.append(lm0 + 2 * lm_pos[lid] + np.arange(2))
+        idx_parts.append(a.blocks[key].offset + np.arange(2))
         psi += [False, False]
     for c, key in enumerate(pose_key):
-        cols.append(p0 + 3 * c + np.arange(3))
-        idx.append(a.blocks[key].offset + np.arange(3))
+        col_parts.append(p0 + 3 * c + np.arange(3))
+        idx_parts.append(a.blocks[key].offset + np.arange(3))
         psi += [True, False, False]
-    cols, idx = np.concatenate(cols), np.concatenate(idx)
+    cols, idx = np.concatenate(col_parts), np.concatenate(idx_parts)
     Pp = a.P[np.ix_(idx, idx)]
     try:
         W_prior = solve_triangular(np.linalg.cholesky(0.5 * (Pp + Pp.T)), np.eye(len(idx)), lower=True)
