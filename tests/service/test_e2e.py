@@ -18,7 +18,7 @@ from sim.publishers import SimPublisher
 from sim.scenario import load_scenario
 from sim.simulate import simulate
 
-SPEED = 10.0
+SPEED = 5.0  # faster starves the service on a slow or busy 2-core machine (frames dropped as late)
 
 
 def service_config(endpoint, **extra):
