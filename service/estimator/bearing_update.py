@@ -43,8 +43,9 @@ class BearingUpdate:
             if lid in ranges:
                 rows.append(range_update.range_row(filt, lid, ranges[lid], key, self.sigma_range**2))
         if filt.config.second_order_bearings and bearing_rows:
-            for row, extra in zip(bearing_rows, second_order_terms(filt, bearing_rows)):
+            for row, (extra, linear) in zip(bearing_rows, second_order_terms(filt, bearing_rows)):
                 row.R += extra
+                row.linear = linear
         statuses = filt.fuse(rows, iterate=True)
         if ranges:
             left = []
@@ -59,11 +60,12 @@ class BearingUpdate:
         return statuses
 
 
-def second_order_terms(filt: "EkfSlam", rows: list["Row"]) -> list[float]:
+def second_order_terms(filt: "EkfSlam", rows: list["Row"]) -> list[tuple[float, bool]]:
     """The second-order variance of each bearing row from the vehicle to a mapped landmark
     (``FilterConfig.second_order_bearings``), at the latest estimate, with the covariance of
     the landmark relative to the camera; one gather of the covariance for the frame; bounded
-    by ``bearing.bounded_second_order``."""
+    by ``bearing.bounded_second_order``; with it, whether the landmark's own uncertainty leaves
+    the bearing ``bearing.linear_enough`` to fuse."""
     st = filt.state
     idx = np.array([row.idx for row in rows], dtype=np.intp)  # psi, x, y of the camera, then the landmark
     H = np.array([row.H for row in rows])
@@ -73,4 +75,6 @@ def second_order_terms(filt: "EkfSlam", rows: list["Row"]) -> list[float]:
     cov_d = P[:, 3:, 3:] - P[:, 3:, 1:3] - P[:, 1:3, 3:] + P[:, 1:3, 1:3]
     d = st.x[idx[:, 3:]] - st.x[idx[:, 1:3]]
     term = bearing.second_order_variances(d, cov_d)
-    return bearing.bounded_second_order(term, first_order).tolist()
+    H_l = H[:, 3:]
+    own = np.einsum("ki,kij,kj->k", H_l, P[:, 3:, 3:], H_l)
+    return list(zip(bearing.bounded_second_order(term, first_order).tolist(), bearing.linear_enough(own).tolist()))

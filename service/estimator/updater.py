@@ -27,6 +27,9 @@ class Row:
     H: np.ndarray  # values at idx
     innovation: float
     R: float
+    #: False: not fused (status reason "nonlinear"): the bearing's own landmark is too uncertain
+    #: along it for a linearized update (``bearing.linear_enough``).
+    linear: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,8 +77,9 @@ def fuse(state: State, rows: list[Row], gate: float, t: float,
     if refine is not None:
         def row_refine(cols, Pc, H, nu, R, accepted, dx):
             return refine(cols, Pc, H, nu, R, [rows[i] for i in accepted.tolist()], dx)
+    linear = None if all(r.linear for r in rows) else np.array([r.linear for r in rows])
     return _fuse(state, cols, H, np.array([r.R for r in rows]), np.array([r.innovation for r in rows]),
-                 [(r.source_id, r.kind) for r in rows], gate, t, row_refine)
+                 [(r.source_id, r.kind) for r in rows], gate, t, row_refine, linear)
 
 
 def fuse_block(state: State, source_id: int, kind: str, idx, H: np.ndarray, innovations: np.ndarray,
@@ -96,7 +100,7 @@ def fuse_block(state: State, source_id: int, kind: str, idx, H: np.ndarray, inno
 
 
 def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.ndarray, sources: list,
-          gate: float, t: float, refine=None) -> list[MeasurementStatus]:
+          gate: float, t: float, refine=None, linear: np.ndarray | None = None) -> list[MeasurementStatus]:
     """Gate and fuse the rows ``H`` (m, len(cols)) over the sorted distinct state indices
     ``cols``, with noise variances ``R`` and innovations ``nu``; ``sources``: (source id, kind)
     of each row. ``refine(cols, P[:, cols], H, nu, R, accepted, dx)``: of the accepted rows (their
@@ -112,10 +116,15 @@ def _fuse(state: State, cols: np.ndarray, H: np.ndarray, R: np.ndarray, nu: np.n
         raise StateError("innovation covariance is not finite and positive")
     nis = nu * nu / var
     accept = nis <= gate
+    if linear is None:
+        reasons = ["fused" if ok else "gate" for ok in accept.tolist()]
+    else:  # rows marked nonlinear are not fused, whatever their NIS
+        accept &= linear
+        reasons = ["fused" if ok else ("gate" if lin else "nonlinear") for ok, lin in zip(accept.tolist(), linear.tolist())]
     statuses = [
-        MeasurementStatus(t, sid, kind, nu_i, var_i, nis_i, ratio_i, ok_i, "fused" if ok_i else "gate")
-        for (sid, kind), nu_i, var_i, nis_i, ratio_i, ok_i in zip(
-            sources, nu.tolist(), var.tolist(), nis.tolist(), (nis / gate).tolist(), accept.tolist())
+        MeasurementStatus(t, sid, kind, nu_i, var_i, nis_i, ratio_i, ok_i, why)
+        for (sid, kind), nu_i, var_i, nis_i, ratio_i, ok_i, why in zip(
+            sources, nu.tolist(), var.tolist(), nis.tolist(), (nis / gate).tolist(), accept.tolist(), reasons)
     ]
     if accept.all():
         a = None  # every row: no index (the common case)

@@ -93,6 +93,8 @@ def test_a_lost_vehicles_bearing_variance_stops_at_an_angles_uniform_variance():
     assert plain[9] < math.pi**2 / 3 and expected[9] == pytest.approx(math.pi**2 / 3, rel=1e-12)
     res = filt.update(frame(filt, order=(9, 3, 7)))
     assert res.statuses[0].source_id == 9
+    # Their spread is the vehicle's, not the landmarks': fusable (bearing.linear_enough).
+    assert [s.reason for s in res.statuses] == ["fused"] * 3
     assert res.statuses[0].innovation_variance == pytest.approx(math.pi**2 / 3, rel=1e-9)
 
 
@@ -125,3 +127,37 @@ def test_a_ray_features_bearing_variance_has_the_same_bound(position_sigma, boun
     else:
         assert first_order + term < math.pi**2 / 3
         assert row.R == pytest.approx(SIGMA**2 + term, rel=1e-12) and term > 0.1 * SIGMA**2
+
+
+@pytest.mark.parametrize("landmark_sigma, fused", [(0.5, True), (5.0, False)])
+def test_a_bearing_its_own_landmark_spreads_past_45_degrees_is_not_fused(landmark_sigma, fused):
+    # A landmark 5 m away known to 5 m: its bearing's prediction spreads over about a radian from
+    # the landmark alone, where a linearized update pins the wrong direction to the noise. Known
+    # to 0.5 m (6 degrees) it is fused as usual.
+    filt = EkfSlam(FilterConfig(sigma_bearing=SIGMA), make_initializer("constrained"), t0=0.0)
+    filt.insert_landmark(1, np.array([5.0, 0.5]), np.eye(2) * landmark_sigma**2)
+    x, P = filt.state.x.copy(), filt.state.P.copy()
+    res = filt.update(BearingFrame(0.0, 0.0, ((1, 0.3),), sigma=SIGMA))
+    (status,) = res.statuses
+    assert status.fused is fused and status.reason == ("fused" if fused else "nonlinear")
+    assert math.isfinite(status.nis)  # the record still says what the bearing was
+    if not fused:
+        assert (filt.state.x == x).all() and (filt.state.P == P).all()
+        assert filt.counters["rejected_nonlinear"] == 1
+
+
+def test_a_ray_features_bearing_past_45_degrees_of_its_own_spread_is_not_fused():
+    from service.estimator.initializers import inverse_depth as idf
+
+    filt = EkfSlam(FilterConfig(sigma_bearing=SIGMA), make_initializer("constrained"), t0=0.0)
+    port = filt.port
+    # Depth 10 m, inverse depth known to 60%: the point spans 6-25 m along the ray; seen from a
+    # camera 8 m on and 3 m aside, a few metres from it, its bearing spreads over tens of degrees.
+    idf.start_feature(port, 4, 0.0, 0.0, SIGMA, idf.InverseDepthParams(rho0=0.1, sigma_rho=0.06))
+    near = idf.feature_row(port, 4, 0.0, 0.0, SIGMA, second_order=True)
+    assert near.linear  # along the anchor's ray the depth does not move the bearing
+    filt.state.x[3:5] += (8.0, 3.0)
+    across = idf.feature_row(port, 4, -1.0, 0.0, SIGMA, second_order=True)
+    o = port.offset(idf.feature_key(4))
+    own = float(across.H[3:] @ filt.state.sub_cov(np.arange(o, o + 4)) @ across.H[3:])
+    assert own > math.radians(45.0) ** 2 and not across.linear

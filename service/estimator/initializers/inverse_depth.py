@@ -56,11 +56,13 @@ def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None, 
     idx = np.array([*pose_idx, off, off + 1, off + 2, off + 3])
     H = np.concatenate([Z_pose, Z_f])
     R = sigma**2
+    linear = True
     if second_order and f[3] > 0:  # at or beyond infinity the point, and its term, are undefined
         P = port.sub_cov(idx)  # psi, x, y of the camera, then the feature
         term = idp.second_order_variance(f, pose[1:], P[np.ix_(_FEATURE_THEN_CAMERA, _FEATURE_THEN_CAMERA)])
         R += float(bearing.bounded_second_order(term, float(H @ P @ H) + R))
-    return Row(lid, "inverse-depth", idx, H, wrap(z - z_hat), R)
+        linear = bool(bearing.linear_enough(Z_f @ P[3:, 3:] @ Z_f))
+    return Row(lid, "inverse-depth", idx, H, wrap(z - z_hat), R, linear)
 
 
 #: Where the feature and the camera's position sit in a feature row's ``idx``, in the order
