@@ -125,6 +125,7 @@ SCHEMA: dict[str, dict[str, tuple[Any, str, str]]] = {
         "relinearize_window": (_F.relinearize_window, "frames", "bound the re-solves to the last this many frames (a multiple of relinearize_every), the filter's state at the window's start as their prior (0: the whole past)"),
         "relinearize_bearings": (_F.relinearize_bearings, "", "the bearings a re-solve uses: fused (the filter's own); ungated or all are diagnostics"),
         "second_order_bearings": (_F.second_order_bearings, "", "a mapped landmark's bearing variance gets the bearing's second-order term (a loop closing after a drift is not fused as if linear)"),
+        "max_landmark_spread": (_F.max_landmark_spread, "deg", "with second_order_bearings: a bearing whose landmark alone spreads its prediction past this is not fused (status nonlinear); 0: off (docs/estimator.md)"),
         "motion": ("imu", "", "the propagation input: a registered motion source (imu, or odometry for a wheeled robot without an IMU; service/sensors.py)"),
         "sigma_range": (range_update.SIGMA_RANGE, "m", "noise of a range beside a bearing ([id, bearing, range] in a frame)"),
         "x0": (list(_F.x0), "rad, m/s, m/s, m, m", "initial [psi, vx, vy, x, y]: at rest at the origin, heading 0"),
@@ -372,6 +373,7 @@ class ServiceConfig:
                 relinearize_window=f["relinearize_window"],
                 relinearize_bearings=f["relinearize_bearings"],
                 second_order_bearings=f["second_order_bearings"],
+                max_landmark_spread=f["max_landmark_spread"],
             )
             fc.validate()
         except (ValueError, TypeError) as e:

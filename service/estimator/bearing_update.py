@@ -77,4 +77,4 @@ def second_order_terms(filt: "EkfSlam", rows: list["Row"]) -> list[tuple[float, 
     term = bearing.second_order_variances(d, cov_d)
     H_l = H[:, 3:]
     own = np.einsum("ki,kij,kj->k", H_l, P[:, 3:, 3:], H_l)
-    return list(zip(bearing.bounded_second_order(term, first_order).tolist(), bearing.linear_enough(own).tolist()))
+    return list(zip(bearing.bounded_second_order(term, first_order).tolist(), bearing.linear_enough(own, filt.config.max_landmark_spread).tolist()))

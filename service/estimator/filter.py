@@ -107,6 +107,12 @@ class FilterConfig:
     #: features' later bearings have it by ``initializer.ray_feature_rows``). False: the plain
     #: EKF's first-order variance.
     second_order_bearings: bool = True
+    #: Degrees; 0: off (the default). A bearing whose landmark (or ray feature) alone spreads its
+    #: prediction past this (``Z_l P_ll Z_l^T``) is not fused, status reason "nonlinear"
+    #: (``bearing.linear_enough``; with ``second_order_bearings``). 45 takes the simulated
+    #: scenarios' outliers down (webmap 5 -> 1, densemap_range15 43 -> 16 in 300 runs) but
+    #: MR.CLAM robot 1's map from 0.24 to 3.6 m (docs/estimator.md): off until that is understood.
+    max_landmark_spread: float = 0.0
 
     def validate(self) -> None:
         def positive(name, seq):
@@ -147,6 +153,9 @@ class FilterConfig:
             raise ValueError("max_landmarks must be >= 1 and max_clones >= 0")
         if not isinstance(self.second_order_bearings, bool):
             raise ValueError(f"second_order_bearings: must be true or false, got {self.second_order_bearings!r}")
+        if not (isinstance(self.max_landmark_spread, (int, float)) and not isinstance(self.max_landmark_spread, bool)
+                and 0.0 <= self.max_landmark_spread <= 180.0):
+            raise ValueError(f"max_landmark_spread: must be in [0, 180] degrees (0: off), got {self.max_landmark_spread!r}")
 
     @property
     def max_dim(self) -> int:

@@ -41,6 +41,10 @@ class InitializerPort:
     def max_clones(self) -> int:
         return int(self._filt.config.max_clones)
 
+    @property
+    def max_landmark_spread(self) -> float:
+        return float(self._filt.config.max_landmark_spread)
+
     def map_full(self, extra: int = 0) -> bool:
         return len(self._filt.landmarks) + extra >= self._filt.config.max_landmarks
 

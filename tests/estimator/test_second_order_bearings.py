@@ -29,10 +29,10 @@ def test_the_batched_second_order_variances_are_the_trace_formula_row_by_row():
         assert bearing.second_order_variance(d[i], S[i]) == got[i]
 
 
-def drifted_filter(second_order: bool, sigmas=(0.02, 0.1, 0.1, 3.0, 2.0)) -> EkfSlam:
+def drifted_filter(second_order: bool, sigmas=(0.02, 0.1, 0.1, 3.0, 2.0), max_landmark_spread=0.0) -> EkfSlam:
     """Mapped landmarks, then a vehicle whose position is known to a few metres only (a loop about
     to close after a drift), with a correlated landmark-vehicle block."""
-    cfg = FilterConfig(sigma_bearing=SIGMA, second_order_bearings=second_order)
+    cfg = FilterConfig(sigma_bearing=SIGMA, second_order_bearings=second_order, max_landmark_spread=max_landmark_spread)
     filt = EkfSlam(cfg, make_initializer("constrained"), t0=0.0)
     for lid, lm in LANDMARKS.items():
         filt.insert_landmark(lid, lm + 0.3, np.array([[2.0, 0.3], [0.3, 1.0]]))
@@ -84,7 +84,7 @@ def test_a_lost_vehicles_bearing_variance_stops_at_an_angles_uniform_variance():
     # 40 m of position sigma after an outage, a heading known to 1 rad: the term alone would be
     # (40 / 12)^4 rad^2; it only fills what the first-order variance leaves below pi^2 / 3, so
     # the bearings still relocalize the vehicle (tests/reliability: a clock jump, a restore).
-    filt = drifted_filter(True, sigmas=(1.0, 0.1, 0.1, 40.0, 40.0))
+    filt = drifted_filter(True, sigmas=(1.0, 0.1, 0.1, 40.0, 40.0), max_landmark_spread=45.0)
     expected = expected_variances(filt, True)
     plain = expected_variances(filt, False)
     # Landmarks 3 and 7 (12-15 m): the first-order variance is already over the bound, nothing is
@@ -93,7 +93,7 @@ def test_a_lost_vehicles_bearing_variance_stops_at_an_angles_uniform_variance():
     assert plain[9] < math.pi**2 / 3 and expected[9] == pytest.approx(math.pi**2 / 3, rel=1e-12)
     res = filt.update(frame(filt, order=(9, 3, 7)))
     assert res.statuses[0].source_id == 9
-    # Their spread is the vehicle's, not the landmarks': fusable (bearing.linear_enough).
+    # Their spread is the vehicle's, not the landmarks': fusable under max_landmark_spread.
     assert [s.reason for s in res.statuses] == ["fused"] * 3
     assert res.statuses[0].innovation_variance == pytest.approx(math.pi**2 / 3, rel=1e-9)
 
@@ -134,7 +134,7 @@ def test_a_bearing_its_own_landmark_spreads_past_45_degrees_is_not_fused(landmar
     # A landmark 5 m away known to 5 m: its bearing's prediction spreads over about a radian from
     # the landmark alone, where a linearized update pins the wrong direction to the noise. Known
     # to 0.5 m (6 degrees) it is fused as usual.
-    filt = EkfSlam(FilterConfig(sigma_bearing=SIGMA), make_initializer("constrained"), t0=0.0)
+    filt = EkfSlam(FilterConfig(sigma_bearing=SIGMA, max_landmark_spread=45.0), make_initializer("constrained"), t0=0.0)
     filt.insert_landmark(1, np.array([5.0, 0.5]), np.eye(2) * landmark_sigma**2)
     x, P = filt.state.x.copy(), filt.state.P.copy()
     res = filt.update(BearingFrame(0.0, 0.0, ((1, 0.3),), sigma=SIGMA))
@@ -149,7 +149,7 @@ def test_a_bearing_its_own_landmark_spreads_past_45_degrees_is_not_fused(landmar
 def test_a_ray_features_bearing_past_45_degrees_of_its_own_spread_is_not_fused():
     from service.estimator.initializers import inverse_depth as idf
 
-    filt = EkfSlam(FilterConfig(sigma_bearing=SIGMA), make_initializer("constrained"), t0=0.0)
+    filt = EkfSlam(FilterConfig(sigma_bearing=SIGMA, max_landmark_spread=45.0), make_initializer("constrained"), t0=0.0)
     port = filt.port
     # Depth 10 m, inverse depth known to 60%: the point spans 6-25 m along the ray; seen from a
     # camera 8 m on and 3 m aside, a few metres from it, its bearing spreads over tens of degrees.
@@ -161,3 +161,13 @@ def test_a_ray_features_bearing_past_45_degrees_of_its_own_spread_is_not_fused()
     o = port.offset(idf.feature_key(4))
     own = float(across.H[3:] @ filt.state.sub_cov(np.arange(o, o + 4)) @ across.H[3:])
     assert own > math.radians(45.0) ** 2 and not across.linear
+
+
+def test_the_spread_limit_is_off_by_default_and_validated():
+    filt = EkfSlam(FilterConfig(sigma_bearing=SIGMA), make_initializer("constrained"), t0=0.0)
+    filt.insert_landmark(1, np.array([5.0, 0.5]), np.eye(2) * 25.0)
+    (status,) = filt.update(BearingFrame(0.0, 0.0, ((1, 0.3),), sigma=SIGMA)).statuses
+    assert status.reason != "nonlinear"
+    for bad in (-1.0, 200.0, math.nan, True):
+        with pytest.raises(ValueError, match="max_landmark_spread"):
+            dataclasses.replace(FilterConfig(), max_landmark_spread=bad).validate()

@@ -67,6 +67,11 @@ class FilterPort(Protocol):
     @property
     def max_clones(self) -> int: ...
 
+    @property
+    def max_landmark_spread(self) -> float:
+        """``FilterConfig.max_landmark_spread`` (degrees; 0: off)."""
+        ...
+
     def map_full(self, extra: int = 0) -> bool:
         """The map (plus ``extra`` landmarks to come) has no room for another landmark."""
         ...
