@@ -102,15 +102,13 @@ def bounded_second_order(term, first_order):
 def linear_enough(own_variance, max_spread_deg: float) -> np.ndarray:
     """Whether bearings whose landmark alone spreads their prediction by ``own_variance``
     (rad^2, ``Z_l P_ll Z_l^T``, an array) can be fused by a linearized update: a spread under
-    ``max_spread_deg`` degrees (``FilterConfig.max_landmark_spread``; 0: any). A ray feature
+    ``max_spread_deg`` degrees (``FilterConfig.max_landmark_spread``; callers skip the test when
+    it is 0, off). A ray feature
     passed at a few metres with its depth uncertain by several took innovations of 90-125
     degrees at NIS 1-3 and came out overconfident for the rest of the run (webmap_fast's
     landmark 14; docs/estimator.md). A lost vehicle is not such a case: its landmarks are known,
     the spread is the vehicle's, and their bearings relocalize it."""
-    own = np.asarray(own_variance, dtype=float)
-    if max_spread_deg <= 0.0:
-        return np.ones(own.shape, dtype=bool)
-    return own <= math.radians(max_spread_deg) ** 2
+    return np.asarray(own_variance, dtype=float) <= math.radians(max_spread_deg) ** 2
 
 
 def second_order_variances(d, cov_d) -> np.ndarray:

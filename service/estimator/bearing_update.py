@@ -75,6 +75,10 @@ def second_order_terms(filt: "EkfSlam", rows: list["Row"]) -> list[tuple[float, 
     cov_d = P[:, 3:, 3:] - P[:, 3:, 1:3] - P[:, 1:3, 3:] + P[:, 1:3, 1:3]
     d = st.x[idx[:, 3:]] - st.x[idx[:, 1:3]]
     term = bearing.second_order_variances(d, cov_d)
+    extra = bearing.bounded_second_order(term, first_order).tolist()
+    limit = filt.config.max_landmark_spread
+    if limit <= 0.0:  # off (the default): nothing more to compute on the frame's path
+        return [(e, True) for e in extra]
     H_l = H[:, 3:]
     own = np.einsum("ki,kij,kj->k", H_l, P[:, 3:, 3:], H_l)
-    return list(zip(bearing.bounded_second_order(term, first_order).tolist(), bearing.linear_enough(own, filt.config.max_landmark_spread).tolist()))
+    return list(zip(extra, bearing.linear_enough(own, limit).tolist()))

@@ -61,7 +61,8 @@ def feature_row(port, lid: int, z: float, pan: float, sigma: float, clone=None, 
         P = port.sub_cov(idx)  # psi, x, y of the camera, then the feature
         term = idp.second_order_variance(f, pose[1:], P[np.ix_(_FEATURE_THEN_CAMERA, _FEATURE_THEN_CAMERA)])
         R += float(bearing.bounded_second_order(term, float(H @ P @ H) + R))
-        linear = bool(bearing.linear_enough(Z_f @ P[3:, 3:] @ Z_f, port.max_landmark_spread))
+        if port.max_landmark_spread > 0.0:
+            linear = bool(bearing.linear_enough(Z_f @ P[3:, 3:] @ Z_f, port.max_landmark_spread))
     return Row(lid, "inverse-depth", idx, H, wrap(z - z_hat), R, linear)
 
 
