@@ -109,3 +109,45 @@ def frame_cost(problem: FrameProblem, dx: np.ndarray, P_inv_cc: np.ndarray | Non
     d = dx[problem.cols]
     P_inv_cc = np.linalg.inv(problem.Pcc) if P_inv_cc is None else P_inv_cc
     return float(d @ P_inv_cc @ d + np.sum(nu * nu / problem.R)) if math.isfinite(d.sum()) else math.inf
+
+
+def iterated_rows(x0: np.ndarray, Pcc: np.ndarray, z: np.ndarray, R: np.ndarray, rows_at,
+                  iterations: int, threshold: float):
+    """The iterated EKF (Bell and Cathey 1993) of a few rows over a few state columns, mean and
+    covariance: the rows re-linearized at the Gauss-Newton solution of the prior ``x0``
+    (``Pcc``, the columns' covariance) plus the measurements ``z`` (noise variances ``R``),
+    so that fusing them gives the iterated posterior. ``rows_at(x) -> (z_hat, H)``: the
+    predictions (wrapped angles) and Jacobians (m, c) at columns' values ``x``.
+
+    Returns ``(H, nu, steps)`` with the innovations ``nu = z - h(x_i) + H_i (x_i - x0)``; or
+    ``None`` when one EKF step already predicts every bearing at its result to within
+    ``threshold`` sigmas (nearly linear: the rows as they are), or when the iteration fails.
+    Unlike ``refine``, the covariance follows the iterate too: for rows linearized at the
+    latest estimate (a ray feature's), whose Jacobians carry no first-estimate property to keep.
+    """
+    sigma = np.sqrt(R)
+    z_hat0, H0 = rows_at(x0)
+
+    def step(x):
+        z_hat, H = rows_at(x)
+        nu = wrap(z - z_hat) + H @ (x - x0)
+        S = H @ Pcc @ H.T
+        S.flat[:: len(z) + 1] += R
+        return x0 + Pcc @ (H.T @ np.linalg.solve(S, nu)), H, nu
+
+    x, _, _ = step(x0)
+    z_hat1, _ = rows_at(x)
+    if not np.max(np.abs(wrap(z_hat1 - z_hat0 - H0 @ (x - x0))) / sigma) > threshold:
+        return None
+    steps = 0
+    while steps < iterations:  # re-linearized steps, as ``refine`` counts them
+        nxt, _, _ = step(x)
+        steps += 1
+        done = np.max(np.abs(H0 @ (nxt - x)) / sigma) < CONVERGED_SIGMA
+        x = nxt
+        if done:
+            break
+    if not np.all(np.isfinite(x)):
+        return None
+    z_hat, H = rows_at(x)
+    return H, wrap(z - z_hat) + H @ (x - x0), steps

@@ -45,6 +45,10 @@ class InitializerPort:
     def max_landmark_spread(self) -> float:
         return float(self._filt.config.max_landmark_spread)
 
+    @property
+    def gate(self) -> float:
+        return float(self._filt.config.gate)
+
     def map_full(self, extra: int = 0) -> bool:
         return len(self._filt.landmarks) + extra >= self._filt.config.max_landmarks
 

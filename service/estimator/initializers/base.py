@@ -72,6 +72,11 @@ class FilterPort(Protocol):
         """``FilterConfig.max_landmark_spread`` (degrees; 0: off)."""
         ...
 
+    @property
+    def gate(self) -> float:
+        """The filter's per-bearing gate (NIS, ``FilterConfig.gate``)."""
+        ...
+
     def map_full(self, extra: int = 0) -> bool:
         """The map (plus ``extra`` landmarks to come) has no room for another landmark."""
         ...

@@ -35,9 +35,10 @@ from scipy.linalg.lapack import dgeqrf, dgesv, dorgqr
 from scipy.special import gammaincinv
 
 from .. import inverse_depth as idp
+from .. import iterated
 from ..angles import wrap, wrap_float
 from ..triangulation import MIN_ABS_SIN, Intersection
-from ..updater import MeasurementStatus
+from ..updater import MeasurementStatus, Row
 from ..vehicle import POSE
 from . import inverse_depth as idf
 from .base import InitRecord, Initializer, Pending, require_positive_fields
@@ -119,6 +120,16 @@ class DelayedParams:
     #: forward camera's overconfidence: docs/estimator.md, "Why the ray feature was
     #: overconfident on the forward camera").
     ray_feature_rows: str = "latest-second-order"
+    #: A ray feature's bearings of a frame are fused by the iterated EKF (re-linearized at the
+    #: Gauss-Newton solution, up to this many times; 0: off) when one EKF step moves a predicted
+    #: bearing more than ``ray_feature_iteration_threshold`` sigmas off its linear prediction: a
+    #: vehicle passing a feature of uncertain depth (docs/estimator.md, "Passing a ray feature").
+    #: Ray features with "latest" rows only: first estimates have no iterate to follow, and a
+    #: feature started from the depth prior (``early``, ``unpaired = "inverse-depth"``) is
+    #: uncertain in depth for most of its life (on MR.CLAM the iteration made robot 1's hybrid
+    #: map better and robot 2's worse: not its default).
+    ray_feature_iterations: int = 10
+    ray_feature_iteration_threshold: float = 1.0
     #: A ray feature converts to a point by Civera's "linearity" index, or "never": it keeps
     #: its rows (``ray_feature_rows``) for life: the map lists it among the landmarks, as a point
     #: (``Pending.final``). Converted, its later bearings are a landmark's (at the conversion's estimate
@@ -133,7 +144,12 @@ class DelayedParams:
 
     def __post_init__(self) -> None:
         require_positive_fields(self, skip=("early", "unpaired", "full_buffer", "ray_feature_rows",
-                                             "ray_feature_convert", "ray_feature_min_evidence"))
+                                             "ray_feature_convert", "ray_feature_min_evidence",
+                                             "ray_feature_iterations"))
+        if not (isinstance(self.ray_feature_iterations, int) and not isinstance(self.ray_feature_iterations, bool)
+                and 0 <= self.ray_feature_iterations <= 50):
+            raise ValueError(f"initializer.ray_feature_iterations: must be an integer in [0, 50], "
+                             f"got {self.ray_feature_iterations!r}")
         if not (math.isfinite(self.ray_feature_min_evidence) and self.ray_feature_min_evidence >= 0.0):
             raise ValueError(f"initializer.ray_feature_min_evidence: must be finite and >= 0, "
                              f"got {self.ray_feature_min_evidence}")
@@ -398,7 +414,57 @@ class DelayedInitializer(Initializer):
                 rows.append(idf.feature_row(port, lid, z, pan, sigma, first=first, second_order=second_order))
                 first_t, n = self.features[lid]
                 self.features[lid] = (first_t, n + 1)
+        if from_rays and not first and rows and self.params.ray_feature_iterations > 0:
+            rows = self._iterated(port, rows, pan)
         return port.fuse(rows)
+
+    def _iterated(self, port, rows: list, pan: float) -> list:
+        """The frame's feature rows re-linearized at the iterated solution of the prior plus
+        their bearings (``iterated.iterated_rows``) when one EKF step is not nearly linear:
+        the vehicle passing a ray feature whose depth is still uncertain, where one linearized
+        bearing collapsed the depth's variance onto a wrong point (webmap_fast's landmark 14,
+        docs/estimator.md). Rows the first linearization gates out are not iterated (the gate
+        stays the first linearization's, so the iteration cannot fit an outlier)."""
+        cols = np.unique(np.concatenate([r.idx for r in rows]))
+        where = [np.searchsorted(cols, r.idx) for r in rows]
+        Pcc = port.sub_cov(cols)
+        gate = port.gate
+        ok = [r.linear and r.innovation * r.innovation <= gate * (r.H @ Pcc[np.ix_(w, w)] @ r.H + r.R)
+              for r, w in zip(rows, where)]
+        kept = [r for r, k in zip(rows, ok) if k]
+        left = [r for r, k in zip(rows, ok) if not k]
+        if not kept:
+            return rows
+        if left:  # rare: the columns of the kept rows only
+            cols = np.unique(np.concatenate([r.idx for r in kept]))
+            where = [np.searchsorted(cols, r.idx) for r in kept]
+            Pcc = port.sub_cov(cols)
+        x0 = port.x[cols].copy()
+
+        def rows_at(x):
+            H = np.zeros((len(kept), cols.size))
+            z_hat = np.empty(len(kept))
+            for i, w in enumerate(where):
+                v = x[w]  # psi, x, y of the camera, then the feature
+                z_hat[i], Z_pose, Z_f = idp.predict(v[:3], v[3:], pan)
+                H[i, w[:3]], H[i, w[3:]] = Z_pose, Z_f
+            return z_hat, H
+
+        z_hat0, _ = rows_at(x0)
+        z = z_hat0 + np.array([r.innovation for r in kept])  # each measurement next to its prediction
+        try:
+            got = iterated.iterated_rows(x0, Pcc, z, np.array([r.R for r in kept]), rows_at,
+                                         self.params.ray_feature_iterations, self.params.ray_feature_iteration_threshold)
+        except (ValueError, np.linalg.LinAlgError):  # an iterate at a feature's anchor, a singular S
+            self.counters["ray_feature_iteration_failed"] += 1
+            return rows
+        if got is None:
+            return rows
+        H, nu, steps = got
+        self.counters["ray_feature_frames_iterated"] += 1
+        self.counters["ray_feature_iterations"] += steps
+        return [Row(r.source_id, r.kind, r.idx, H[i, w], float(nu[i]), r.R, r.linear)
+                for i, (r, w) in enumerate(zip(kept, where))] + left
 
     def _features_never_convert(self) -> bool:
         return (self.params.ray_feature_convert == "never" and self.params.unpaired == "ray-feature"
