@@ -111,13 +111,13 @@ def frame_cost(problem: FrameProblem, dx: np.ndarray, P_inv_cc: np.ndarray | Non
     return float(d @ P_inv_cc @ d + np.sum(nu * nu / problem.R)) if math.isfinite(d.sum()) else math.inf
 
 
-def iterated_rows(x0: np.ndarray, Pcc: np.ndarray, z: np.ndarray, R: np.ndarray, rows_at,
+def iterated_rows(x0: np.ndarray, Pcc: np.ndarray, innovations: np.ndarray, R: np.ndarray, rows_at,
                   iterations: int, threshold: float):
     """The iterated EKF (Bell and Cathey 1993) of a few rows over a few state columns, mean and
     covariance: the rows re-linearized at the Gauss-Newton solution of the prior ``x0``
-    (``Pcc``, the columns' covariance) plus the measurements ``z`` (noise variances ``R``),
-    so that fusing them gives the iterated posterior. ``rows_at(x) -> (z_hat, H)``: the
-    predictions (wrapped angles) and Jacobians (m, c) at columns' values ``x``.
+    (``Pcc``, the columns' covariance) plus their measurements (``innovations`` at ``x0``, noise
+    variances ``R``), so that fusing them gives the iterated posterior. ``rows_at(x) -> (z_hat,
+    H)``: the predictions (wrapped angles) and Jacobians (m, c) at columns' values ``x``.
 
     Returns ``(H, nu, steps)`` with the innovations ``nu = z - h(x_i) + H_i (x_i - x0)``; or
     ``None`` when one EKF step already predicts every bearing at its result to within
@@ -127,9 +127,10 @@ def iterated_rows(x0: np.ndarray, Pcc: np.ndarray, z: np.ndarray, R: np.ndarray,
     """
     sigma = np.sqrt(R)
     z_hat0, H0 = rows_at(x0)
+    z = z_hat0 + innovations  # each measurement next to its prediction
 
     def step(x):
-        z_hat, H = rows_at(x)
+        z_hat, H = (z_hat0, H0) if x is x0 else rows_at(x)
         nu = wrap(z - z_hat) + H @ (x - x0)
         S = H @ Pcc @ H.T
         S.flat[:: len(z) + 1] += R

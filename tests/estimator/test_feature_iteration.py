@@ -50,7 +50,7 @@ def test_the_fused_iterated_rows_give_the_maximum_a_posteriori_point():
     from scipy.optimize import least_squares
 
     x0, P, z, R = close_pass(depth_sigma=3.0)
-    got = iterated.iterated_rows(x0, P, z, R, rows_at, iterations=20, threshold=1.0)
+    got = iterated.iterated_rows(x0, P, wrap(z - rows_at(x0)[0]), R, rows_at, iterations=20, threshold=1.0)
     assert got is not None
     H, nu, steps = got
     assert steps > 1
@@ -75,8 +75,7 @@ def test_nearly_linear_rows_are_left_as_they_are():
     # Far from the point, the depth known to 1 cm and a bearing within a sigma of its prediction.
     x0, P, _, R = close_pass(depth_sigma=0.01)
     x0[1:3] = [-30.0, -2.0]
-    z = rows_at(x0)[0] + 0.5 * SIGMA
-    assert iterated.iterated_rows(x0, P, z, R, rows_at, iterations=20, threshold=1.0) is None
+    assert iterated.iterated_rows(x0, P, np.array([0.5 * SIGMA]), R, rows_at, iterations=20, threshold=1.0) is None
 
 
 def feature_passed_close():

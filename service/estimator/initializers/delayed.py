@@ -450,10 +450,8 @@ class DelayedInitializer(Initializer):
                 H[i, w[:3]], H[i, w[3:]] = Z_pose, Z_f
             return z_hat, H
 
-        z_hat0, _ = rows_at(x0)
-        z = z_hat0 + np.array([r.innovation for r in kept])  # each measurement next to its prediction
         try:
-            got = iterated.iterated_rows(x0, Pcc, z, np.array([r.R for r in kept]), rows_at,
+            got = iterated.iterated_rows(x0, Pcc, np.array([r.innovation for r in kept]), np.array([r.R for r in kept]), rows_at,
                                          self.params.ray_feature_iterations, self.params.ray_feature_iteration_threshold)
         except (ValueError, np.linalg.LinAlgError):  # an iterate at a feature's anchor, a singular S
             self.counters["ray_feature_iteration_failed"] += 1
