@@ -121,7 +121,8 @@ def iterated_rows(x0: np.ndarray, Pcc: np.ndarray, innovations: np.ndarray, R: n
 
     Returns ``(H, nu, steps)`` with the innovations ``nu = z - h(x_i) + H_i (x_i - x0)``; or
     ``None`` when one EKF step already predicts every bearing at its result to within
-    ``threshold`` sigmas (nearly linear: the rows as they are), or when the iteration fails.
+    ``threshold`` sigmas (nearly linear: the rows as they are). Raises ``ArithmeticError`` when
+    the iterate is not finite (and ``rows_at``'s or the solve's errors as they come).
     Unlike ``refine``, the covariance follows the iterate too: for rows linearized at the
     latest estimate (a ray feature's), whose Jacobians carry no first-estimate property to keep.
     """
@@ -149,6 +150,6 @@ def iterated_rows(x0: np.ndarray, Pcc: np.ndarray, innovations: np.ndarray, R: n
         if done:
             break
     if not np.all(np.isfinite(x)):
-        return None
+        raise ArithmeticError("iterated feature update diverged")
     z_hat, H = rows_at(x)
     return H, wrap(z - z_hat) + H @ (x - x0), steps

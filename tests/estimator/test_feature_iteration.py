@@ -114,10 +114,37 @@ def test_a_feature_passed_close_is_iterated_and_an_outlier_is_not():
     assert status.reason == "gate"
 
 
+def test_an_iterate_that_diverges_is_counted_and_the_rows_are_fused_as_they_were(monkeypatch):
+    filt, init, key = feature_passed_close()
+    port = filt.port
+    f = filt.state.mean(key)
+    farther = f[:2] + 1.25 / f[3] * np.array([math.cos(f[2]), math.sin(f[2])])
+    psi, x, y = port.x[[0, 3, 4]]
+    row = idf.feature_row(port, LID, wrap(math.atan2(farther[1] - y, farther[0] - x) - psi - PAN), PAN, SIGMA)
+    real = idp.predict
+    calls = []
+
+    def poisoned(pose, feature, pan, jacobians=True):  # the prior's prediction, then NaN
+        calls.append(1)
+        z, Z_pose, Z_f = real(pose, feature, pan)
+        return (z, Z_pose, Z_f) if len(calls) == 1 else (z, Z_pose * math.nan, Z_f)
+
+    monkeypatch.setattr(idp, "predict", poisoned)
+    x, P = filt.state.x.copy(), filt.state.P.copy()
+    assert init._iterated(port, [row], PAN) == [row]
+    assert init.counters["ray_feature_iteration_failed"] == 1 and init.counters["ray_feature_frames_iterated"] == 0
+    np.testing.assert_array_equal(filt.state.x, x)  # the iteration never touches the state
+    np.testing.assert_array_equal(filt.state.P, P)
+    with pytest.raises(ArithmeticError):
+        iterated.iterated_rows(np.zeros(2), np.eye(2), np.array([0.1]), np.array([1e-4]),
+                               lambda v: (np.array([0.0]), np.array([[math.nan, 1.0]]) if v.any() else np.array([[1.0, 1.0]])),
+                               iterations=3, threshold=1e-9)
+
+
 def test_a_close_pass_of_webmap_fast_leaves_the_feature_consistent_only_when_iterated():
     # Traced in docs/estimator.md: the vehicle passes feature 14 at 1.4 m while its depth is
     # 19 +- 3.6 m; one linearized bearing (innovation -94 deg at NIS 0.4) took its inverse
-    # depth's sigma from 0.0098 to 0.0006 around a point 8 m off.
+    # depth's sigma from 0.0098 to 0.0006 around a point 5.5 m off.
     run = simulate("webmap_fast", 5)
     nees = {}
     for iterations in (0, DelayedParams().ray_feature_iterations):

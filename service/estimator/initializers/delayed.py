@@ -453,7 +453,8 @@ class DelayedInitializer(Initializer):
         try:
             got = iterated.iterated_rows(x0, Pcc, np.array([r.innovation for r in kept]), np.array([r.R for r in kept]), rows_at,
                                          self.params.ray_feature_iterations, self.params.ray_feature_iteration_threshold)
-        except (ValueError, np.linalg.LinAlgError):  # an iterate at a feature's anchor, a singular S
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):  # an iterate at a feature's anchor, diverged, a singular S
+            # The frame is fused as if not iterated: nothing of the iteration reaches the state.
             self.counters["ray_feature_iteration_failed"] += 1
             return rows
         if got is None:
