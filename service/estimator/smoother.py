@@ -203,6 +203,10 @@ class SmootherResult:
     dropped: dict[int, str] = field(default_factory=dict)  # landmark id -> why it was left out
     #: Landmarks solved but not reported: their solved rays lack the parallax to place them.
     unplaced: dict[int, str] = field(default_factory=dict)
+    unplaced_points: dict[int, np.ndarray] = field(default_factory=dict)  # where they were solved
+    #: When asked for (``covariances=True``): every solved landmark's marginal covariance (placed
+    #: and unplaced), see ``landmark_covariances``; empty when the curvature is singular.
+    landmark_covariances: dict[int, np.ndarray] = field(default_factory=dict)
     chi2_bounds: tuple[float, float] = (0.0, math.inf)
 
     @property
@@ -547,7 +551,42 @@ def build_problem(
     return _assemble(data, K, states, dict(initial_landmarks or {}))
 
 
-def _solve(problem: SmootherProblem, x_init, dropped, max_iterations: int, ftol: float = 1e-9) -> SmootherResult:
+#: Right-hand sides solved at once for the landmarks' marginals (even: a landmark's two columns
+#: stay together); bounds the memory to n x this many numbers.
+_MARGINAL_COLUMNS = 64
+
+
+def landmark_covariances(problem: SmootherProblem, x: np.ndarray) -> dict[int, np.ndarray]:
+    """Each landmark's marginal covariance at ``x``: its 2 x 2 block of ``(J^T J)^-1``.
+
+    At the solution this is the Laplace approximation of the posterior (Gauss-Newton curvature,
+    the residuals' second derivatives left out, as a filter's linearization leaves them): what the
+    best estimate's own Gaussian says of its landmarks, the yardstick of a filter's landmark
+    NEES. Empty when the curvature is singular or the solve is not finite.
+    """
+    _, J = problem.evaluate(x, True)
+    try:
+        lu = splu((J.T @ J).tocsc(), **_SPD_LU)
+    except RuntimeError:  # exactly singular: an unobservable direction
+        return {}
+    ns = 5 * problem.n_states
+    n_lm = 2 * len(problem.landmark_ids)
+    out: dict[int, np.ndarray] = {}
+    for start in range(0, n_lm, _MARGINAL_COLUMNS):
+        cols = np.arange(start, min(start + _MARGINAL_COLUMNS, n_lm))
+        E = np.zeros((problem.n, len(cols)))
+        E[ns + cols, np.arange(len(cols))] = 1.0
+        block = lu.solve(E)[ns + start:ns + start + len(cols)]
+        if not np.all(np.isfinite(block)):
+            return {}
+        for c in range(0, len(cols), 2):
+            C = block[c:c + 2, c:c + 2]
+            out[problem.landmark_ids[(start + c) // 2]] = 0.5 * (C + C.T)
+    return out
+
+
+def _solve(problem: SmootherProblem, x_init, dropped, max_iterations: int, ftol: float = 1e-9,
+           covariances: bool = False) -> SmootherResult:
     sol = levenberg_marquardt(problem.evaluate, x_init, max_iterations=max_iterations, ftol=ftol)
     X, L = problem.split(sol.x)
     states = X.copy()
@@ -556,7 +595,7 @@ def _solve(problem: SmootherProblem, x_init, dropped, max_iterations: int, ftol:
     # noisy rays from the initial trajectory.
     cams = X[problem._b_key][:, [vehicle.X, vehicle.Y]]
     bounds = np.searchsorted(problem._b_lm, np.arange(len(problem.landmark_ids) + 1))
-    landmarks, unplaced = {}, {}
+    landmarks, unplaced, unplaced_points = {}, {}, {}
     for n, lid in enumerate(problem.landmark_ids):
         rows = slice(bounds[n], bounds[n + 1])
         par = solved_parallax(cams[rows], L[n])
@@ -565,6 +604,7 @@ def _solve(problem: SmootherProblem, x_init, dropped, max_iterations: int, ftol:
             landmarks[lid] = L[n].copy()
         else:
             unplaced[lid] = f"solved parallax {math.degrees(par):.2f} deg < {math.degrees(max(MIN_PARALLAX, PLACE_SIGMAS * sigma)):.2f} deg"
+            unplaced_points[lid] = L[n].copy()
     dof = problem.m - problem.n
     return SmootherResult(
         times=problem.times,
@@ -577,6 +617,8 @@ def _solve(problem: SmootherProblem, x_init, dropped, max_iterations: int, ftol:
         converged=sol.converged,
         dropped=dropped,
         unplaced=unplaced,
+        unplaced_points=unplaced_points,
+        landmark_covariances=landmark_covariances(problem, sol.x) if covariances else {},
         chi2_bounds=chi2_bounds(dof),
     )
 
@@ -598,6 +640,7 @@ def smooth(
     initial_states: np.ndarray | None = None,
     initial_landmarks: dict[int, np.ndarray] | None = None,
     max_iterations: int = 30,
+    covariances: bool = False,
 ) -> SmootherResult:
     """The maximum a posteriori trajectory and map given all the data.
 
@@ -610,6 +653,7 @@ def smooth(
     triangulated from the initial trajectory. Landmarks seen from fewer than two keyframes, or
     that cannot be triangulated, are left out and listed in ``dropped``; those solved without the
     parallax to place them are listed in ``unplaced``. Check ``ok`` before using the result.
+    ``covariances``: also each solved landmark's marginal covariance (``landmark_covariances``).
     """
     _check_iterations(max_iterations)
     problem, x_init, dropped = build_problem(
@@ -623,7 +667,7 @@ def smooth(
         initial_states=initial_states,
         initial_landmarks=initial_landmarks,
     )
-    return _solve(problem, x_init, dropped, max_iterations)
+    return _solve(problem, x_init, dropped, max_iterations, covariances=covariances)
 
 
 #: Prefix solves stop once an accepted step gains less than this, relative. The last steps of a
@@ -661,6 +705,7 @@ def smooth_prefixes(
     sigma_bearing: float,
     fallback_states: np.ndarray | None = None,
     max_iterations: int = 30,
+    covariances: bool = False,
 ) -> list[PrefixSolution]:
     """The causal optimum: the smoothing solution on each prefix ``frames[:k]`` for ``k`` in
     ``ends`` (increasing), read at its last frame, so the estimate at ``t`` uses data up to ``t``.
@@ -668,7 +713,8 @@ def smooth_prefixes(
     Each prefix starts from the previous prefix's solution extended by dead reckoning. When
     ``fallback_states`` ``(K+1, 5)`` is given (e.g. a filter's trajectory), a second start from
     it is solved too when the warm start fails or when it starts below the warm solution's cost,
-    and the lower cost is kept.
+    and the lower cost is kept. ``covariances``: the last prefix's solution (a full smoother's)
+    carries its landmarks' marginal covariances.
     """
     _check_iterations(max_iterations)
     data = _prepare(imu, frames, t0=t0, x0=x0, P0=P0, imu_density=imu_density, sigma_bearing=sigma_bearing)
@@ -687,13 +733,14 @@ def smooth_prefixes(
         else:
             states = np.vstack([prev.states, data.dead_reckoning(prev.states[-1], prev_k, k)[1:]])
             lms = prev.landmarks
+        cov = covariances and k == ends[-1]
         problem, x_warm, dropped = _assemble(data, k, states, lms)
-        res, start = _solve(problem, x_warm, dropped, max_iterations, PREFIX_FTOL), "warm"
+        res, start = _solve(problem, x_warm, dropped, max_iterations, PREFIX_FTOL, cov), "warm"
         if fallback_states is not None:
             problem, x_fb, dropped = _assemble(data, k, fallback_states[: k + 1], {})
             r0 = problem.evaluate(x_fb)
             if not res.ok or float(r0 @ r0) < res.cost:
-                alt = _solve(problem, x_fb, dropped, max_iterations, PREFIX_FTOL)
+                alt = _solve(problem, x_fb, dropped, max_iterations, PREFIX_FTOL, cov)
                 if alt.cost < res.cost:
                     res, start = alt, "fallback"
         out.append(PrefixSolution(k, float(res.times[-1]), res.states[-1].copy(), res.cost, res.dof,

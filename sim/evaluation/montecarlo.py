@@ -25,7 +25,8 @@ from scipy.stats import chi2, wilcoxon
 
 from service.estimator.initializers import NAMES
 
-from .runner import CAUSAL_SPACING, NOMINAL_OUTLIER_RATE, OUTLIER_NEES, BatchMetrics, RunMetrics, evaluate_run
+from .runner import (CAUSAL_SPACING, NOMINAL_OUTLIER_RATE, OUTLIER_NEES, BatchMetrics, RunMetrics, count_outliers,
+                     evaluate_run)
 
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 20131129  # fixed, so a report is reproducible from its runs
@@ -259,27 +260,46 @@ def _filter_row(runs: list[RunMetrics], batches: list[BatchMetrics | None]) -> d
         "time_to_init": describe_pooled([r.time_to_init for r in runs]),
         "sightings_to_init": describe_pooled([r.sightings_to_init for r in runs]),
         "outliers": describe(r.outliers for r in runs),
-        "outlier_fraction": fraction([r.outliers for r in runs], [r.landmarks_scored for r in runs]),
+        "outlier_fraction": outlier_row([r.outliers for r in runs], [r.landmarks_scored for r in runs]),
         "rejected": describe(r.rejected for r in runs),
         "mean_nis": describe(r.mean_nis for r in runs),
         "runtime_s": describe(r.runtime_s for r in runs),
         "anees_pose": consistency(runs, "nees_pose", 3),
         "anees_pos": consistency(runs, "nees_pos", 2),
     }
-    row["outlier_fraction"]["nominal"] = NOMINAL_OUTLIER_RATE
-    row["outlier_fraction"]["to_nominal"] = row["outlier_fraction"]["value"] / NOMINAL_OUTLIER_RATE
     if all(b is not None for b in batches):
         ok = [b.ok for b in batches]
         row["ratio_smoother"] = ratio([r.pos_rmse for r, k in zip(runs, ok) if k],
                                       [b.pos_rmse for b, k in zip(batches, ok) if k])
         sq = [_common_sq(r, b) for r, b, k in zip(runs, batches, ok) if k]
         row["ratio_landmark_smoother"] = ratio_of_rms([f for f, _ in sq], [o for _, o in sq])
+        row["outliers_beside_smoother"] = outliers_beside(runs, batches, ok)
         if all(b.causal for b in batches):
             for phase in ("all", "lap2", "closure"):
                 row[f"ratio_causal_{phase}"] = ratio([r.causal[phase] for r in runs],
                                                      [b.causal[phase] for b in batches])
             row["pos_rmse_at_prefixes"] = describe(r.causal["all"] for r in runs)
     return row
+
+
+def outlier_row(outliers: list[int], scored: list[int]) -> dict:
+    """The outlier fraction of ``sum(outliers) / sum(scored)``, with its multiple of the nominal rate."""
+    row = fraction(outliers, scored)
+    row["nominal"] = NOMINAL_OUTLIER_RATE
+    row["to_nominal"] = row["value"] / NOMINAL_OUTLIER_RATE
+    return row
+
+
+def outliers_beside(runs: list[RunMetrics], batches: list[BatchMetrics], ok: list[bool]) -> dict:
+    """A filter's outliers and the full smoother's on the same landmarks (those both scored, on the
+    runs the smoother solved plausibly): what the best estimate's own Gaussian gets there."""
+    common = [sorted(set(r.landmark_nees) & set(b.landmark_nees)) for r, b, k in zip(runs, batches, ok) if k]
+    pairs = [(r, b) for r, b, k in zip(runs, batches, ok) if k]
+    n = [len(c) for c in common]
+    return {
+        "filter": outlier_row([count_outliers({i: r.landmark_nees[i] for i in c}) for (r, _), c in zip(pairs, common)], n),
+        "smoother": outlier_row([count_outliers({i: b.landmark_nees[i] for i in c}) for (_, b), c in zip(pairs, common)], n),
+    }
 
 
 def _batch_summary(batches: list[BatchMetrics]) -> dict:
@@ -295,6 +315,7 @@ def _batch_summary(batches: list[BatchMetrics]) -> dict:
         "landmark_rmse": describe(b.landmark_rmse for b in ok),
         "landmark_median": describe(b.landmark_median for b in ok),
         "unplaced": describe(b.unplaced for b in batches),
+        "outlier_fraction": outlier_row([count_outliers(b.landmark_nees) for b in ok], [len(b.landmark_nees) for b in ok]),
         "runtime_s": describe(b.runtime_s for b in batches),
     }
     if all(b.causal for b in batches):

@@ -33,6 +33,8 @@ ROWS = [
     ("sightings_to_init", "sightings to initialize", "p", "{:.1f}"),
     ("outlier_fraction", "outliers (NEES > {nees:.2f}) among scored landmarks, nominal {nominal:.2%}", "f", "{:.2%}"),
     ("outlier_fraction.to_nominal", "  as a multiple of the nominal rate", "x", "{:.1f}x"),
+    ("outliers_beside_smoother.filter.to_nominal", "  on the landmarks the full smoother scored too: this filter", "x", "{:.1f}x"),
+    ("outliers_beside_smoother.smoother.to_nominal", "  the full smoother on the same landmarks", "x", "{:.1f}x"),
     ("rejected", "bearings rejected by the gate per run", "d", "{:.1f}"),
     ("mean_nis", "mean NIS of landmark bearings (expect 1)", "d", "{:.2f}"),
     ("runtime_s", "filter run time per run (s)", "d", "{:.2f}"),
@@ -81,7 +83,7 @@ def markdown_table(scenario: str, data: dict, names: list[str], label: str) -> s
     lines.append("|---|" + "---|" * len(names))
     for key, text, kind, fmt in ROWS:
         vals = [_get(data["filters"][n], key) for n in names]
-        if all(v is None for v in vals) and (key.startswith(("ratio", "conversion"))):
+        if all(v is None for v in vals) and (key.startswith(("ratio", "conversion", "outliers_beside"))):
             continue
         text = text.format(nees=data.get("outlier_nees", 0.0), nominal=_get(data["filters"][names[0]], "outlier_fraction.nominal") or 0.0)
         lines.append(f"| {text} | " + " | ".join(cell(v, kind, fmt) for v in vals) + " |")
@@ -103,6 +105,7 @@ def references_text(scenario: str, data: dict) -> str:
         f"position RMSE {d(b['pos_rmse'])} m, heading RMSE {d(b['heading_rmse_deg'])} deg, "
         f"landmark RMSE {d(b['landmark_rmse'])} m over its placed landmarks, "
         f"{d(b['unplaced'], '{:.1f}')} landmarks per run solved without the parallax to be placed; "
+        f"{_outliers_text(b.get('outlier_fraction'))}; "
         f"{d(b['runtime_s'], '{:.1f}')} s per run; started from the constrained filter's estimate, "
         f"and in {b['from_causal']} run(s) the causal optimum's solution on the whole run had the lower cost and was kept."
     ]
@@ -123,6 +126,14 @@ def references_text(scenario: str, data: dict) -> str:
         if c["failures"]:
             lines.append(f"Failed prefix solves (left out of every comparison with it): {'; '.join(c['failures'][:5])}.")
     return "\n".join(lines) + "\n"
+
+
+def _outliers_text(f) -> str:
+    """The full smoother's landmark outliers, by the filters' test on its own covariances."""
+    if not f or not math.isfinite(f["value"]):
+        return "no landmark covariances"
+    return (f"landmark outliers {f['value']:.2%}{_ci_text(f['ci'], '{:.2%}')} of {f['n']} solved "
+            f"({f['to_nominal']:.1f}x the nominal rate; NEES under its marginal covariance at the solution)")
 
 
 def _p(v) -> str:
@@ -173,10 +184,14 @@ def goals_table(report: dict, variant: str = "constrained", rival: str = "invers
         a = row["anees_pose"]
         pr = (data.get("paired") or {}).get(rival, {}).get("pos_rmse")
         vs = "-" if pr is None else f"{pr['wins_a']}/{pr['n']}, p = {_p(pr['p_a_worse'])}"
+        beside = row.get("outliers_beside_smoother")
+        sm = "" if not beside else (
+            f"; same landmarks as the full smoother: {_num(beside['filter']['to_nominal'], '{:.1f}x')} "
+            f"against its {_num(beside['smoother']['to_nominal'], '{:.1f}x')}")
         lines.append(
             f"| {scenario} ({len(data['seeds'])}) | {r('ratio_causal_all')}, {r('ratio_causal_lap2')}, {r('ratio_causal_closure')} | "
             f"{a['mean']:.2f} [{a['band'][0]:.2f}, {a['band'][1]:.2f}] | "
-            f"{row['outlier_fraction']['to_nominal']:.1f}x ({row['outlier_fraction']['value']:.2%}) | {vs} |"
+            f"{row['outlier_fraction']['to_nominal']:.1f}x ({row['outlier_fraction']['value']:.2%}){sm} | {vs} |"
         )
     return "\n".join(lines) + "\n"
 

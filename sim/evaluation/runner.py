@@ -178,6 +178,7 @@ class RunMetrics:
     fused: int
     runtime_s: float
     landmark_errors: dict[int, float] = field(default_factory=dict)  # placed landmarks only
+    landmark_nees: dict[int, float] = field(default_factory=dict)  # every scored landmark with a covariance
     landmarks: dict = field(default_factory=dict)
     init_counters: dict = field(default_factory=dict)
     #: Position RMSE at the causal optimum's prefix ends (its solved ones): "all", "lap2", "closure".
@@ -199,19 +200,27 @@ def score_landmarks(run: SimRun, est_xy: np.ndarray, landmarks: dict, seen: dict
     The smoother's rule applies: a landmark whose rays, from the estimated positions that saw it to
     its estimated point, spread over too little parallax (``smoother.placeable``) cannot be placed;
     it is counted, and left out of the errors. The NEES test covers every landmark handed over.
-    Returns ``(errors of the placed, outliers, unplaced)``.
+    Returns ``(errors of the placed, NEES of each, unplaced)``.
     """
     from service.estimator.smoother import placeable, solved_parallax
 
-    errors, outliers, unplaced = {}, 0, 0
+    errors, nees, unplaced = {}, {}, 0
     for lid, (m, C) in landmarks.items():
         e = np.asarray(m) - run.landmarks[lid]
-        outliers += int(e @ np.linalg.solve(C, e) > OUTLIER_NEES)
+        nees[lid] = landmark_nees(e, C)
         if placeable(solved_parallax(est_xy[seen[lid]], m), sigma):
             errors[lid] = float(np.hypot(*e))
         else:
             unplaced += 1
-    return errors, outliers, unplaced
+    return errors, nees, unplaced
+
+
+def landmark_nees(error: np.ndarray, cov: np.ndarray) -> float:
+    return float(error @ np.linalg.solve(cov, error))
+
+
+def count_outliers(nees: dict[int, float]) -> int:
+    return sum(q > OUTLIER_NEES for q in nees.values())
 
 
 def _rms(values) -> float:
@@ -224,7 +233,7 @@ def metrics(run: SimRun, tr: FilterTrace, seen: dict | None = None) -> RunMetric
     pos_err = np.hypot(err[:, 3], err[:, 4])
     seen = sightings_by_landmark(run) if seen is None else seen
     scored = {**tr.landmarks, **tr.features}
-    lm_err, outliers, unplaced = score_landmarks(run, tr.x[:, 3:5], scored, seen, run.scenario.camera.sigma)
+    lm_err, lm_nees, unplaced = score_landmarks(run, tr.x[:, 3:5], scored, seen, run.scenario.camera.sigma)
     log = tr.init_log
     truth = run.landmarks
     return RunMetrics(
@@ -245,7 +254,7 @@ def metrics(run: SimRun, tr: FilterTrace, seen: dict | None = None) -> RunMetric
         landmarks_scored=len(scored) + tr.features_unplaced,
         landmarks_unplaced=unplaced + tr.features_unplaced,
         landmark_sq_sum=float(np.sum(np.square(list(lm_err.values())))),
-        outliers=outliers,
+        outliers=count_outliers(lm_nees),
         features_started=tr.init_counters.get("started", 0),
         init_err=np.array([np.hypot(*(r.point - truth[r.source_id])) for r in log]),
         init_err_pair=np.array([np.hypot(*(r.point_from_pair - truth[r.source_id])) for r in log]),
@@ -257,6 +266,7 @@ def metrics(run: SimRun, tr: FilterTrace, seen: dict | None = None) -> RunMetric
         fused=tr.counters.get("fused", 0),
         runtime_s=tr.runtime_s,
         landmark_errors=lm_err,
+        landmark_nees=lm_nees,
         landmarks={k: (m.tolist(), C.tolist()) for k, (m, C) in tr.landmarks.items()},
         init_counters=tr.init_counters,
     )
@@ -311,6 +321,9 @@ class BatchMetrics:
     iterations: int
     runtime_s: float
     start: str = "filter"  # which start gave the kept solution
+    #: NEES of every solved landmark (placed or not) under its marginal covariance at the solution
+    #: (``smoother.landmark_covariances``): the outlier test a filter's map gets, on the best estimate.
+    landmark_nees: dict[int, float] = field(default_factory=dict)
     #: Causal optimum: position RMSE at its solved prefix ends ("all", "lap2", "closure"), and
     #: how its solves went.
     causal: dict = field(default_factory=dict)
@@ -331,6 +344,7 @@ def run_batch(run: SimRun, initial: FilterTrace, alternative=None) -> BatchMetri
         initial_states=np.vstack([x0, initial.x]),
         initial_landmarks={k: m for k, (m, _) in initial.landmarks.items()},
         max_iterations=100,
+        covariances=True,
     )
     runtime = time.perf_counter() - start
     start_kept = "filter"
@@ -339,6 +353,8 @@ def run_batch(run: SimRun, initial: FilterTrace, alternative=None) -> BatchMetri
     err = vehicle_errors(run, res.times[1:], res.states[1:])
     pos_err = np.hypot(err[:, 3], err[:, 4])
     lm_err = {lid: float(np.hypot(*(p - run.landmarks[lid]))) for lid, p in res.landmarks.items()}
+    solved = {**res.landmarks, **res.unplaced_points}
+    nees = {lid: landmark_nees(solved[lid] - run.landmarks[lid], C) for lid, C in res.landmark_covariances.items()}
     return BatchMetrics(
         pos_rmse=_rms(pos_err),
         heading_rmse=_rms(err[:, 0]),
@@ -353,6 +369,7 @@ def run_batch(run: SimRun, initial: FilterTrace, alternative=None) -> BatchMetri
         iterations=int(res.iterations),
         runtime_s=runtime,
         start=start_kept,
+        landmark_nees=nees,
     )
 
 
@@ -394,7 +411,7 @@ def run_causal(run: SimRun, fallback: FilterTrace, spacing: float, phases: dict)
     x0 = np.array(filter_config_for(run).x0)
     start = time.perf_counter()
     sols = smooth_prefixes(run.imu, run.frames, ends, **_smoother_args(run),
-                           fallback_states=np.vstack([x0, fallback.x]), max_iterations=50)
+                           fallback_states=np.vstack([x0, fallback.x]), max_iterations=50, covariances=True)
     runtime = time.perf_counter() - start
     t = np.array([s.t for s in sols])
     err = vehicle_errors(run, t, np.array([s.state for s in sols]))

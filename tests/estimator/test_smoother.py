@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from service.estimator import bearing, vehicle
+from service.estimator import bearing, smoother, vehicle
 from service.estimator.angles import wrap
 from service.estimator.smoother import build_problem, placeable, smooth, smooth_prefixes, solved_parallax, triangulate
 from service.samples import BearingFrame, ImuSample
@@ -216,6 +216,46 @@ def test_a_landmark_without_solved_parallax_is_not_placed():
     res = smooth(d["imu"], frames, t0=0.0, x0=d["x0"], P0=P0, imu_density=DENSITY, sigma_bearing=SIGMA)
     assert 77 not in res.landmarks and "solved parallax" in res.unplaced[77]
     assert res.landmarks.keys() == run(d).landmarks.keys()  # the others are placed as before
+
+
+def _solution_vector(problem, res):
+    solved = {**res.landmarks, **res.unplaced_points}
+    return np.concatenate([res.states.ravel(), np.concatenate([solved[i] for i in problem.landmark_ids])])
+
+
+def test_landmark_covariances_are_the_blocks_of_the_inverse_curvature(monkeypatch):
+    d = simulate(4, duration=20.0)
+    args = dict(t0=0.0, x0=d["x0"], P0=P0, imu_density=DENSITY, sigma_bearing=SIGMA)
+    problem, _, _ = build_problem(d["imu"], d["frames"], **args)
+    monkeypatch.setattr(smoother, "_MARGINAL_COLUMNS", 4)  # several blocks of right-hand sides
+    res = smooth(d["imu"], d["frames"], **args, covariances=True)
+    assert res.ok and sorted(res.landmark_covariances) == problem.landmark_ids
+    _, J = problem.evaluate(_solution_vector(problem, res), True)
+    dense = np.linalg.inv((J.T @ J).toarray())
+    ns = 5 * problem.n_states
+    for n, lid in enumerate(problem.landmark_ids):
+        block = dense[ns + 2 * n:ns + 2 * n + 2, ns + 2 * n:ns + 2 * n + 2]
+        np.testing.assert_allclose(res.landmark_covariances[lid], block, rtol=1e-8, atol=1e-12)
+    assert not smooth(d["imu"], d["frames"], **args).landmark_covariances  # only when asked
+
+
+def test_landmark_covariances_are_consistent_over_noisy_runs():
+    # The solution's landmark NEES under its own covariances averages the 2 dof of a consistent
+    # Gaussian; a covariance off by a factor of 2 either way would put the mean near 1 or 4. The
+    # prior's mean is drawn from the prior (the truth is the simulation's start): a prior centred on
+    # the truth would make every covariance conservative (measured: mean 1.3 over 64 runs).
+    nees = []
+    for seed in range(32):
+        d = simulate(100 + seed, duration=20.0)
+        rng = np.random.default_rng(seed)
+        res = run(d, covariances=True, x0=d["x0"] + np.sqrt(np.diag(P0)) * rng.standard_normal(5))
+        assert res.ok
+        for lid, p in res.landmarks.items():
+            e = p - d["landmarks"][lid]
+            nees.append(float(e @ np.linalg.solve(res.landmark_covariances[lid], e)))
+    assert len(nees) >= 200
+    # Over other seeds the mean of 32 runs ranged 1.63-2.38 (five sets): runs share their errors.
+    assert 1.4 < np.mean(nees) < 2.9, np.mean(nees)
 
 
 def test_solved_parallax_and_placeable():

@@ -1,4 +1,5 @@
-"""The smoother against GTSAM on the same problem: the same minimum, found by another solver.
+"""The smoother against GTSAM on the same problem: the same minimum, found by another solver,
+and the same landmark marginal covariances there.
 
 GTSAM (the optional ``reference`` extra) builds the factor graph from the 2-D models: Pose2 +
 velocity per keyframe, BearingFactor2D for every bearing (the pan folded into the measured
@@ -89,7 +90,7 @@ def test_same_minimum_as_gtsam():
     d = simulate(7, duration=8.0, n_landmarks=8)
     args = dict(t0=0.0, x0=d["x0"], P0=P0, imu_density=DENSITY, sigma_bearing=SIGMA)
     problem, x_init, _ = build_problem(d["imu"], d["frames"], **args)
-    ours = smooth(d["imu"], d["frames"], **args, max_iterations=100)
+    ours = smooth(d["imu"], d["frames"], **args, max_iterations=100, covariances=True)
     assert ours.ok, ours.failure
 
     # GTSAM starts elsewhere than ours (dead reckoning): the same minimum from two starts.
@@ -140,3 +141,9 @@ def test_same_minimum_as_gtsam():
         np.testing.assert_allclose(result.atVector(L(lid)), p, atol=1e-5)
     # GTSAM's start was far from the minimum: the agreement is not the start's.
     assert 2.0 * graph.error(values) > 10.0 * ours.cost
+    # The landmarks' marginal covariances at the minimum (the Laplace approximation), by GTSAM's
+    # own elimination: the yardstick of the filters' landmark NEES (docs/evaluation.md).
+    marginals = gtsam.Marginals(graph, result)
+    assert sorted(ours.landmark_covariances) == sorted(problem.landmark_ids)
+    for lid, C in ours.landmark_covariances.items():
+        np.testing.assert_allclose(C, marginals.marginalCovariance(L(lid)), rtol=1e-4, atol=1e-10)

@@ -11,6 +11,7 @@ from sim.evaluation.report import goals_table, markdown_table, paired_table, ref
 from sim.evaluation.runner import (
     NOMINAL_OUTLIER_RATE,
     OUTLIER_NEES,
+    count_outliers,
     evaluate_run,
     prefix_ends,
     run_phases,
@@ -70,8 +71,9 @@ def test_landmarks_without_parallax_on_their_estimated_geometry_are_not_placed()
         0: (truth[0] + [0.5, 0.0], np.eye(2)),  # near: placed, inside 3 sigma
         1: (np.array([5.0, 5000.0]), np.eye(2)),  # 5 km away from a 10 m baseline: not placed
     }
-    errors, outliers, unplaced = score_landmarks(run, est_xy, lms, seen, math.radians(1.0))
-    assert set(errors) == {0} and unplaced == 1 and outliers == 1  # the far one is also an outlier
+    errors, nees, unplaced = score_landmarks(run, est_xy, lms, seen, math.radians(1.0))
+    assert set(errors) == {0} and unplaced == 1
+    assert nees[0] == pytest.approx(0.25) and count_outliers(nees) == 1  # the far one is also an outlier
 
 
 def test_phases_of_a_run():
@@ -107,9 +109,22 @@ def test_a_short_evaluation_end_to_end(short_runs):
     den = [b.causal["all"] for _, _, _, b in short_runs]
     assert row["ratio_causal_all"]["value"] == pytest.approx(sum(num) / sum(den))
     assert data["paired"]["inverse-depth"]["pos_rmse"]["n"] == 2
+    # The full smoother's landmarks get the filters' outlier test, on its own covariances; the
+    # comparison on the landmarks both scored counts each side on the same set.
+    for _, _, m, b in short_runs:
+        assert b.landmark_nees and set(b.landmark_nees) >= set(b.landmark_errors)
+        assert all(q >= 0.0 for q in b.landmark_nees.values())
+    assert data["batch"]["outlier_fraction"]["n"] == sum(len(b.landmark_nees) for *_, b in short_runs)
+    beside = row["outliers_beside_smoother"]
+    common = [set(m["constrained"].landmark_nees) & set(b.landmark_nees) for _, _, m, b in short_runs]
+    assert beside["filter"]["n"] == beside["smoother"]["n"] == sum(map(len, common)) > 0
+    assert beside["filter"]["value"] == pytest.approx(sum(
+        count_outliers({i: m["constrained"].landmark_nees[i] for i in c}) for (_, _, m, _), c in zip(short_runs, common)
+    ) / beside["filter"]["n"])
     text = markdown_table("webmap_short", data, ["constrained", "inverse-depth"], "FEJ")
     text += references_text("webmap_short", data) + paired_table("webmap_short", data) + goals_table(report)
     assert "ratio to the causal optimum" in text and "nominal 0.27%" in text and "nan" not in text.replace("-", "")
+    assert "the full smoother on the same landmarks" in text and "NEES under its marginal covariance" in text
 
 
 def test_a_cached_run_is_loaded_instead_of_rerun(tmp_path, short_runs, monkeypatch):
