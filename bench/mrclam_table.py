@@ -60,7 +60,7 @@ def main() -> int:
         # With range every new landmark is placed from its first range and bearing: the
         # initializer never acts, so one range-bearing run per robot is the yardstick.
         runs = [*((n, False, "fej", None) for n in NAMES), ("constrained+early", False, "fej", None),
-                ("inverse-depth", False, "standard", None),
+                ("constrained", False, "standard", None), ("inverse-depth", False, "standard", None),
                 ("inverse-depth", False, "fej", mrclam.ODOMETRY_SCALE_MEAN), ("constrained", True, "fej", None)]
         if args.only:
             runs = [r for r in runs if r[0] in args.only.split(",") and not r[1] and r[2] == "fej" and r[3] is None]
