@@ -562,7 +562,8 @@ def landmark_covariances(problem: SmootherProblem, x: np.ndarray) -> dict[int, n
     At the solution this is the Laplace approximation of the posterior (Gauss-Newton curvature,
     the residuals' second derivatives left out, as a filter's linearization leaves them): what the
     best estimate's own Gaussian says of its landmarks, the yardstick of a filter's landmark
-    NEES. Empty when the curvature is singular or the solve is not finite.
+    NEES. Empty when the curvature is singular or the solve is not finite; a landmark whose block
+    is not positive definite (rounding on a nearly singular curvature) is left out.
     """
     _, J = problem.evaluate(x, True)
     try:
@@ -581,7 +582,9 @@ def landmark_covariances(problem: SmootherProblem, x: np.ndarray) -> dict[int, n
             return {}
         for c in range(0, len(cols), 2):
             C = block[c:c + 2, c:c + 2]
-            out[problem.landmark_ids[(start + c) // 2]] = 0.5 * (C + C.T)
+            C = 0.5 * (C + C.T)
+            if C[0, 0] > 0.0 and C[0, 0] * C[1, 1] - C[0, 1] ** 2 > 0.0:
+                out[problem.landmark_ids[(start + c) // 2]] = C
     return out
 
 

@@ -293,13 +293,14 @@ def outlier_row(outliers: list[int], scored: list[int]) -> dict:
 def outliers_beside(runs: list[RunMetrics], batches: list[BatchMetrics], ok: list[bool]) -> dict:
     """A filter's outliers and the full smoother's on the same landmarks (those both scored, on the
     runs the smoother solved plausibly): what the best estimate's own Gaussian gets there."""
-    common = [sorted(set(r.landmark_nees) & set(b.landmark_nees)) for r, b, k in zip(runs, batches, ok) if k]
     pairs = [(r, b) for r, b, k in zip(runs, batches, ok) if k]
+    common = [r.landmark_nees.keys() & b.landmark_nees.keys() for r, b in pairs]
     n = [len(c) for c in common]
-    return {
-        "filter": outlier_row([count_outliers({i: r.landmark_nees[i] for i in c}) for (r, _), c in zip(pairs, common)], n),
-        "smoother": outlier_row([count_outliers({i: b.landmark_nees[i] for i in c}) for (_, b), c in zip(pairs, common)], n),
-    }
+
+    def side(pick):
+        return outlier_row([count_outliers({i: pick(r, b)[i] for i in c}) for (r, b), c in zip(pairs, common)], n)
+
+    return {"filter": side(lambda r, b: r.landmark_nees), "smoother": side(lambda r, b: b.landmark_nees)}
 
 
 def _batch_summary(batches: list[BatchMetrics]) -> dict:

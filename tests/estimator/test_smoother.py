@@ -6,7 +6,8 @@ import pytest
 
 from service.estimator import bearing, smoother, vehicle
 from service.estimator.angles import wrap
-from service.estimator.smoother import build_problem, placeable, smooth, smooth_prefixes, solved_parallax, triangulate
+from service.estimator.smoother import (build_problem, landmark_covariances, placeable, smooth, smooth_prefixes,
+                                        solved_parallax, triangulate)
 from service.samples import BearingFrame, ImuSample
 
 from .numdiff import jacobian
@@ -237,6 +238,30 @@ def test_landmark_covariances_are_the_blocks_of_the_inverse_curvature(monkeypatc
         block = dense[ns + 2 * n:ns + 2 * n + 2, ns + 2 * n:ns + 2 * n + 2]
         np.testing.assert_allclose(res.landmark_covariances[lid], block, rtol=1e-8, atol=1e-12)
     assert not smooth(d["imu"], d["frames"], **args).landmark_covariances  # only when asked
+
+
+class _FakeFactor:
+    def __init__(self, value):
+        self.value = value
+
+    def solve(self, E):
+        return np.full(E.shape, self.value)
+
+
+@pytest.mark.parametrize("fault", ["singular", "not finite", "not positive definite"])
+def test_landmark_covariances_of_a_broken_curvature_are_left_out(monkeypatch, fault):
+    d = simulate(4, duration=10.0)
+    problem, x, _ = build_problem(d["imu"], d["frames"], t0=0.0, x0=d["x0"], P0=P0, imu_density=DENSITY,
+                                  sigma_bearing=SIGMA)
+    assert landmark_covariances(problem, x)  # the real factor gives them all
+
+    def broken(*_, **__):
+        if fault == "singular":
+            raise RuntimeError("Factor is exactly singular")
+        return _FakeFactor(math.nan if fault == "not finite" else -1.0)
+
+    monkeypatch.setattr(smoother, "splu", broken)
+    assert landmark_covariances(problem, x) == {}  # no covariance rather than a wrong one
 
 
 def test_landmark_covariances_are_consistent_over_noisy_runs():

@@ -127,6 +127,17 @@ def test_a_short_evaluation_end_to_end(short_runs):
     assert "the full smoother on the same landmarks" in text and "NEES under its marginal covariance" in text
 
 
+def test_a_smoother_without_landmark_covariances_is_reported_so():
+    from sim.evaluation.report import _outliers_text
+
+    none = mc.outlier_row([0, 0], [0, 0])  # runs whose curvature gave no covariances
+    assert none["n"] == 0 and math.isnan(none["to_nominal"])
+    assert _outliers_text(none) == "no landmark covariances"
+    some = mc.outlier_row([1, 0], [100, 100])
+    assert some["to_nominal"] == pytest.approx(0.005 / NOMINAL_OUTLIER_RATE)
+    assert "0.50%" in _outliers_text(some) and "of 200 solved" in _outliers_text(some)
+
+
 def test_a_cached_run_is_loaded_instead_of_rerun(tmp_path, short_runs, monkeypatch):
     job = mc.Job("webmap_track", 0, ("constrained",), True, 10.0, str(tmp_path))
     stored = short_runs[0]
